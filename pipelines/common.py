@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -36,15 +35,6 @@ def required_path(cfg: DictConfig, key: str, *, exists: bool = False, example: s
     if exists and not path.exists():
         raise ValueError(f"{key}={path} does not exist")
     return path
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (a crash never leaves a truncated file for DVC to cache)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
-    tmp.replace(path)
 
 
 def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):

@@ -8,7 +8,8 @@ from omegaconf import DictConfig
 
 from acot.configs import from_dict
 from acot.data.convert import ConvertConfig, convert
-from pipelines.common import dataset_spec, plain, required_path, write_json
+from acot.jsonio import write_json
+from pipelines.common import dataset_spec, plain, required_path
 
 log = logging.getLogger(__name__)
 

@@ -21,7 +21,8 @@ from omegaconf import DictConfig
 from acot.configs import from_dict, to_dict
 from acot.eval.openloop import OpenLoopConfig, evaluate_openloop
 from acot.eval.policy_runner import PolicyRunner
-from pipelines.common import dataset_spec, plain, required_path, tracking_config, write_json
+from acot.jsonio import write_json
+from pipelines.common import dataset_spec, plain, required_path, tracking_config
 from pipelines.serve import policy_settings
 
 log = logging.getLogger(__name__)

@@ -25,7 +25,8 @@ from acot.eval.policy_runner import PolicySource
 from acot.eval.results import ResultLog
 from acot.eval.rollout import RolloutConfig, evaluate
 from acot.eval.suites import build_suite
-from pipelines.common import dataset_spec, plain, required_path, tracking_config, write_json
+from acot.jsonio import write_json
+from pipelines.common import dataset_spec, plain, required_path, tracking_config
 from pipelines.serve import policy_settings
 
 log = logging.getLogger(__name__)

@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from acot.configs import from_dict
 from acot.data.stats import load_stats
+from acot.jsonio import write_json
 from acot.train.config import RayConfig, TrackingConfig, TrainConfig
 from acot.train.loop import TrainJob
 from pipelines.common import (
@@ -29,7 +30,6 @@ from pipelines.common import (
     plain,
     required_path,
     tracking_config,
-    write_json,
 )
 
 log = logging.getLogger(__name__)

@@ -13,7 +13,8 @@ from omegaconf import DictConfig
 
 from acot.data.qa import validate_dataset
 from acot.data.qa_visual import write_visual_report
-from pipelines.common import dataset_spec, required_path, write_json
+from acot.jsonio import write_json
+from pipelines.common import dataset_spec, required_path
 
 log = logging.getLogger(__name__)
 

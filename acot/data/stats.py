@@ -31,6 +31,7 @@ from tqdm import tqdm
 from acot.data.chunks import episode_chunks
 from acot.data.lerobot_files import data_files
 from acot.data.spec import ACTION, STATE, ChunkSpec
+from acot.jsonio import write_json
 
 QUANTILES = (0.01, 0.99)
 STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99", "count")
@@ -202,11 +203,7 @@ def _episode_arrays(rows: list, chunk: ChunkSpec, state: bool) -> dict[str, np.n
 
 
 def save_stats(stats: dict, path: Path, **meta) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps({**stats, "meta": meta}, indent=2))
-    tmp.replace(path)
+    write_json(path, {**stats, "meta": meta})
 
 
 def load_stats(path: Path) -> dict[str, dict[str, np.ndarray]]:

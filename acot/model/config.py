@@ -16,6 +16,7 @@ from typing import Any
 
 VARIANTS = ("baseline", "ear", "iar", "ear_iar")
 STATE_MODES = ("none", "discrete", "continuous")
+VISION_STEMS = ("patch", "conv")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
@@ -81,8 +82,18 @@ class VisionConfig:
     depth: int = 27
     mlp_dim: int = 4304
     num_heads: int = 16
+    # patch: SigLIP's one strided convolution (the layout PaliGemma weights load into); conv: 3x3 stride-2
+    # convolutions down to the same token grid (Xiao et al. 2021, "Early convolutions help transformers see
+    # better"), for towers trained from scratch on little data, where a patch stem learns slowly.
+    stem: str = "patch"
 
     def __post_init__(self) -> None:
+        _check_choice("vision.stem", self.stem, VISION_STEMS)
+        if self.stem == "conv" and (self.patch_size < 2 or self.patch_size & (self.patch_size - 1)):
+            raise ValueError(
+                f"vision.stem=conv halves the resolution per layer, so vision.patch_size must be a power of 2 "
+                f"(got {self.patch_size}); use 8 or 16, or stem=patch"
+            )
         _check_positive(
             "VisionConfig",
             patch_size=self.patch_size,

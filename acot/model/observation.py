@@ -21,6 +21,7 @@ class Observation:
     tokenized_prompt: Tensor  # [b, T] long
     tokenized_prompt_mask: Tensor  # [b, T] bool
     state: Tensor | None = None  # [b, s] normalised (consumed by the continuous-state token)
+    state_mask: Tensor | None = None  # [b] bool, False: the state token is masked (train-time state dropout)
 
     @property
     def batch_size(self) -> int:
@@ -33,6 +34,7 @@ class Observation:
             tokenized_prompt=self.tokenized_prompt.to(device),
             tokenized_prompt_mask=self.tokenized_prompt_mask.to(device),
             state=None if self.state is None else self.state.to(device),
+            state_mask=None if self.state_mask is None else self.state_mask.to(device),
         )
 
     @classmethod
@@ -46,7 +48,8 @@ class Observation:
         task_key: str = "task",
     ) -> Observation:
         """From a LeRobot-style batch: `cfg.image_keys` images [b, 3, H, W] (uint8, or float in [0, 1]),
-        optional `<image key>_mask` [b] bool, `task` list[str], optional normalised state [b, s<=state_dim].
+        optional `<image key>_mask` [b] bool, `task` list[str], optional normalised state [b, s<=state_dim]
+        and its optional `<state key>_mask` [b] bool (continuous state only).
 
         Images are resized (with padding, keeping aspect) to `cfg.image_size` and mapped to [-1, 1]. A camera
         missing from the batch becomes a black, masked image; at least one must be present.
@@ -70,7 +73,7 @@ class Observation:
                 images[key] = torch.full((b, 3, cfg.image_size, cfg.image_size), -1.0, device=device)
                 masks[key] = torch.zeros(b, dtype=torch.bool, device=device)
 
-        state = None
+        state = state_mask = None
         if cfg.state_mode != "none":
             if state_key not in batch:
                 raise ValueError(f"state_mode={cfg.state_mode!r} needs {state_key!r} in the batch.")
@@ -80,10 +83,16 @@ class Observation:
                     f"state has {state.shape[-1]} dims, more than model state_dim={cfg.state_dim}."
                 )
             state = F.pad(state, (0, cfg.state_dim - state.shape[-1]))
+            if f"{state_key}_mask" in batch:
+                if cfg.state_mode != "continuous":
+                    raise ValueError(
+                        f"{state_key}_mask needs state_mode='continuous' (the prompt has no mask)"
+                    )
+                state_mask = torch.as_tensor(batch[f"{state_key}_mask"], device=device).bool()
         tokens, token_mask = tokenize_prompts(
             tokenizer, tasks, cfg.max_token_len, states=state if cfg.state_mode == "discrete" else None
         )
-        return cls(images, masks, tokens.to(device), token_mask.to(device), state)
+        return cls(images, masks, tokens.to(device), token_mask.to(device), state, state_mask)
 
 
 def _to_model_image(image: Tensor, size: int) -> Tensor:

@@ -1,11 +1,14 @@
 """SigLIP vision transformer (PaliGemma's image encoder, without the MAP pooling head).
 
-Pre-LayerNorm ViT: non-overlapping patch convolution + learned position embeddings, `depth` blocks of
-bidirectional attention and a tanh-GELU MLP, then a final LayerNorm. Names follow the HF/LeRobot layout
+Pre-LayerNorm ViT: a stem that turns the image into a grid of tokens (SigLIP's non-overlapping patch
+convolution, or a stack of 3x3 convolutions: `VisionConfig.stem`) + learned position embeddings, `depth` blocks
+of bidirectional attention and a tanh-GELU MLP, then a final LayerNorm. Names follow the HF/LeRobot layout
 (`embeddings.patch_embedding` flattened to `patch_embedding`, `layers.{i}.self_attn.q_proj`, `mlp.fc1`, ...).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -59,6 +62,35 @@ class SigLIPLayer(nn.Module):
         return x + self.mlp(self.layer_norm2(x))
 
 
+class ConvStem(nn.Module):
+    """[b, 3, S, S] -> [b, width, S / patch, S / patch]: log2(patch) 3x3 stride-2 convolutions (GroupNorm,
+    GELU; channels 32, 64, ... up to width), then a 1x1 convolution to the width. The same token grid as the
+    patch stem, but each token's features are built from local, translation-equivariant filters."""
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        depth = int(math.log2(cfg.patch_size))
+        channels = [3, *(min(cfg.width, 32 * 2**i) for i in range(depth))]
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip(channels[:-1], channels[1:]):
+            layers += [
+                nn.Conv2d(c_in, c_out, 3, stride=2, padding=1),
+                nn.GroupNorm(min(8, c_out), c_out),
+                nn.GELU(),
+            ]
+        layers.append(nn.Conv2d(channels[-1], cfg.width, 1))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.layers(images)
+
+
+def build_stem(cfg: VisionConfig) -> nn.Module:
+    if cfg.stem == "conv":
+        return ConvStem(cfg)
+    return nn.Conv2d(3, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+
+
 class SigLIP(nn.Module):
     """images [b, 3, S, S] in [-1, 1] -> patch features [b, (S / patch)^2, width]."""
 
@@ -66,7 +98,7 @@ class SigLIP(nn.Module):
         super().__init__()
         self.image_size = image_size
         num_patches = (image_size // cfg.patch_size) ** 2
-        self.patch_embedding = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.patch_embedding = build_stem(cfg)  # [b, 3, S, S] -> [b, width, S / patch, S / patch]
         self.position_embedding = nn.Embedding(num_patches, cfg.width)
         self.layers = nn.ModuleList(SigLIPLayer(cfg) for _ in range(cfg.depth))
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=_LN_EPS)

@@ -53,5 +53,8 @@ class VLM(nn.Module):
             if obs.state is None:
                 raise ValueError("state_mode='continuous' needs Observation.state.")
             tokens.append(self.state_proj(obs.state)[:, None, :])
-            masks.append(torch.ones(b, 1, dtype=torch.bool, device=obs.state.device))
+            if obs.state_mask is None:
+                masks.append(torch.ones(b, 1, dtype=torch.bool, device=obs.state.device))
+            else:
+                masks.append(obs.state_mask[:, None])
         return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1))

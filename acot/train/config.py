@@ -80,8 +80,14 @@ class DataConfig:
     frame_cache: bool | None = None  # decode every video once into memory; None: when it fits cache_max_gib
     cache_max_gib: float = 4.0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    # Fraction of training samples whose state token is masked out. A policy that sees the robot's own pose
+    # learns to copy it and ignores the cameras (measured on `sim`: shuffling the images across a batch left
+    # its held-out error unchanged), so part of the batch must be solved from the images alone.
+    state_dropout: float = 0.0
 
     def __post_init__(self):
+        if not 0 <= self.state_dropout < 1:
+            raise ValueError(f"train.data.state_dropout must be in [0, 1), got {self.state_dropout}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"train.data.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.val_samples < 0 or self.loader_workers < 0:

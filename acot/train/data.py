@@ -38,7 +38,7 @@ from acot.train.config import AugmentConfig, BatchLayout
 from acot.train.frame_cache import FrameCache
 
 # Tags separating the independent random streams drawn from one sample key.
-_AUGMENT, _NOISE = 1, 2
+_AUGMENT, _NOISE, _STATE_DROP = 1, 2, 3
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -185,7 +185,13 @@ class ChunkDataset(Dataset):
         frame_cache: FrameCache | None,
         augment: AugmentConfig | None,
         seed: int,
+        state_dropout: float = 0.0,
     ):
+        if state_dropout > 0 and model.state_mode != "continuous":
+            raise ValueError(
+                f"train.data.state_dropout={state_dropout} masks the continuous state token, but "
+                f"model.state_mode={model.state_mode!r}; use state_mode=continuous or state_dropout=0"
+            )
         if (model.action_horizon, model.ref_horizon) != (spec.chunk.action_horizon, spec.chunk.ref_horizon):
             raise ValueError(
                 f"model horizons H={model.action_horizon}, H_ref={model.ref_horizon} differ from the benchmark's "
@@ -199,6 +205,7 @@ class ChunkDataset(Dataset):
             )
         self.root, self.spec, self.model, self.normalizer = Path(root), spec, model, normalizer
         self.table, self.cache, self.augment, self.seed = table, frame_cache, augment, seed
+        self.state_dropout = state_dropout
         self.cameras = [k for k in model.image_keys if k in spec.features.image_features]
         self._lerobot = None  # opened lazily, in the worker process that decodes
 
@@ -239,6 +246,9 @@ class ChunkDataset(Dataset):
             sample[cam] = image
         if self.table.state is not None:
             sample[STATE] = self.normalizer.normalize("state", torch.from_numpy(self.table.state[index]))
+            if self.state_dropout > 0:  # own stream: the augmentation draws stay those of a run without it
+                keep = np.random.default_rng([self.seed, key, _STATE_DROP]).random() >= self.state_dropout
+                sample[f"{STATE}_mask"] = torch.tensor(bool(keep))
         chunks = split_window(window.float(), is_pad.bool(), self.spec.chunk)
         pad = self.model.action_dim - window.shape[-1]  # zero action dims up to the model's width
         for name in ("actions", "coarse_actions"):

@@ -7,22 +7,33 @@ future actions (no simulator). Reported over the valid (unpadded) steps and the 
     val/action_mse                            MSE of sampled vs recorded actions, normalised space
     val/gripper_accuracy                      open/closed agreement of the gripper dim (discrete encodings)
     val/action_magnitude, val/target_magnitude mean |a| of sampled / recorded actions, raw units
+    val/camera_reliance                       action flow loss with every sample's images swapped for another
+                                              held-out frame's, minus the real one: ~0 means the policy ignores
+                                              its cameras (what a policy that can copy the robot's own state
+                                              learns: see train.data.state_dropout)
 
 Every rank evaluates its share of the fixed validation frames; sums are all-reduced, so the numbers do not
-depend on the number of workers.
+depend on the number of workers (except camera_reliance a little: which frame lends its images depends on how
+the frames are split into micro-batches).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 import torch.distributed as dist
 
 from acot.data.normalize import Normalizer
 from acot.data.spec import DatasetSpec
+from acot.model.observation import Observation
 from acot.model.policy import ACoTPolicy
 from acot.train.config import TrainConfig
 
-_KEYS = ("loss", "action_flow", "ear_flow", "samples", "se", "steps", "grip_ok", "grip_n", "mag", "tgt_mag")
+_KEYS = (
+    *("loss", "action_flow", "ear_flow", "samples", "se", "steps", "grip_ok", "grip_n", "mag", "tgt_mag"),
+    *("swap_flow", "swap_ref_flow", "swap_n"),
+)
 
 
 @torch.no_grad()
@@ -51,6 +62,21 @@ def evaluate(
                 coarse_noise=batch["coarse_noise"],
                 time=batch["time"],
             )
+            if b > 1:
+                swapped = policy.compute_loss(
+                    _swap_cameras(batch["obs"]),
+                    batch["actions"],
+                    batch["coarse_actions"],
+                    1,
+                    batch["action_is_pad"],
+                    batch["coarse_is_pad"],
+                    noise=batch["noise"],
+                    coarse_noise=batch["coarse_noise"],
+                    time=batch["time"],
+                )
+                sums["swap_flow"] += swapped["action_flow"].item() * b
+                sums["swap_ref_flow"] += out["action_flow"].item() * b
+                sums["swap_n"] += b
             pred = policy.sample_actions(
                 batch["obs"],
                 cfg.sample_steps,
@@ -86,4 +112,15 @@ def evaluate(
     metrics["val/target_magnitude"] = s["tgt_mag"] / max(s["steps"], 1)
     if s["grip_n"]:
         metrics["val/gripper_accuracy"] = s["grip_ok"] / s["grip_n"]
+    if s["swap_n"]:
+        metrics["val/camera_reliance"] = (s["swap_flow"] - s["swap_ref_flow"]) / s["swap_n"]
     return metrics
+
+
+def _swap_cameras(obs: Observation) -> Observation:
+    """Every sample gets the next sample's images (validation frames are spread over the held-out episodes)."""
+    return dataclasses.replace(
+        obs,
+        images={k: v.roll(1, 0) for k, v in obs.images.items()},
+        image_masks={k: m.roll(1, 0) for k, m in obs.image_masks.items()},
+    )

@@ -21,6 +21,7 @@ import av
 import numpy as np
 
 from acot.data import lerobot_files
+from acot.jsonio import write_json
 
 FrameCache = Mapping[str, np.ndarray]  # camera key -> [N, h, w, 3] uint8 (memory-mapped)
 
@@ -52,9 +53,7 @@ def open_frame_cache(root: Path, cache_dir: Path, keys: Sequence[str]) -> FrameC
     manifest = cache_dir / "manifest.json"
     if not (manifest.is_file() and json.loads(manifest.read_text()).get("fingerprint") == fingerprint):
         _build(root, cache_dir, keys)
-        tmp = manifest.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"fingerprint": fingerprint, "keys": list(keys), "root": str(root)}))
-        tmp.replace(manifest)
+        write_json(manifest, {"fingerprint": fingerprint, "keys": list(keys), "root": str(root)})
     return {key: np.load(cache_dir / f"{key}.npy", mmap_mode="r") for key in keys}
 
 

@@ -22,6 +22,7 @@ import torch.distributed as dist
 from acot.configs import to_dict
 from acot.data.normalize import Normalizer
 from acot.data.spec import DatasetSpec
+from acot.jsonio import write_json
 from acot.model.config import ModelConfig, model_config_to_dict
 from acot.model.freeze import cast_frozen
 from acot.model.policy import ACoTPolicy
@@ -120,7 +121,7 @@ def train(job: TrainJob, env: Dist) -> dict[str, Any]:
         "steps_this_attempt": trained,
     }
     if env.rank == 0:
-        (run_dir / RESULT_FILE).write_text(json.dumps(result, indent=2))
+        write_json(run_dir / RESULT_FILE, result)  # the driver reads it after the workers exit
     return result
 
 
@@ -222,7 +223,7 @@ def build_data(job: TrainJob, env: Dist, layout: BatchLayout, start_step: int):
         frame_cache=cache,
         seed=cfg.seed,
     )
-    train_set = D.ChunkDataset(**common, augment=cfg.data.augment)
+    train_set = D.ChunkDataset(**common, augment=cfg.data.augment, state_dropout=cfg.data.state_dropout)
     sampler = D.StepSampler(train_frames, layout, env.rank, cfg.seed, start_step, cfg.steps)
     loader = D.make_loader(
         train_set, sampler, D.Collate(job.model, cfg.seed, cfg.noise_draws), cfg.data.loader_workers

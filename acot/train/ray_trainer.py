@@ -48,7 +48,13 @@ def _init_ray(cfg: RayConfig) -> bool:
     if ray.is_initialized():  # a caller that set Ray up itself
         return False
     address = cfg.address or "local"
-    # Workers inherit the driver's environment (HF/MLflow/offline settings) only through the runtime env.
+    ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False, log_to_driver=True)
+    return True
+
+
+def runtime_env() -> dict[str, Any]:
+    """The job's Ray runtime env: the driver's offline/tracking settings (workers inherit the driver's
+    environment only through it) and a setup hook that quiets Ray's internals."""
     keep = (
         "HF_LEROBOT_HOME",
         "HF_HUB_OFFLINE",
@@ -56,9 +62,21 @@ def _init_ray(cfg: RayConfig) -> bool:
         "MLFLOW_DISABLE_TELEMETRY",
         "MUJOCO_GL",
     )
-    env_vars = {k: os.environ[k] for k in keep if k in os.environ}
-    ray.init(address=address, runtime_env={"env_vars": env_vars}, include_dashboard=False, log_to_driver=True)
-    return True
+    return {
+        "env_vars": {k: os.environ[k] for k in keep if k in os.environ},
+        "worker_process_setup_hook": f"{__name__}.quiet_ray_internals",
+    }
+
+
+# Without the dashboard (we never start it: it costs a core here) Ray's state API is absent, and Train's
+# placement-group cleaner warns about that every second for the whole run: ~900 lines per 13-minute training.
+_NOISY_LOGGERS = ("ray.train.v2._internal.execution.controller.placement_group_cleaner",)
+
+
+def quiet_ray_internals() -> None:
+    """``worker_process_setup_hook``: runs in every Ray worker process of an embedded run."""
+    for name in _NOISY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.ERROR)
 
 
 def scaling_config(cfg: RayConfig):

@@ -106,3 +106,13 @@ def test_tiny_depth_is_divisible_by_three():
 def test_hydra_yaml_selects_the_preset(name):
     node = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{name}.yaml"), resolve=True)
     assert model_config_from_dict(node) == get_preset(name)
+
+
+def test_vision_stem_choices_are_validated():
+    from acot.model.config import VisionConfig
+
+    with pytest.raises(ValueError, match="Did you mean 'conv'"):
+        VisionConfig(stem="cnv")
+    with pytest.raises(ValueError, match="must be a power of 2"):
+        VisionConfig(stem="conv", patch_size=14)
+    assert VisionConfig(stem="conv", patch_size=16).stem == "conv"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -111,6 +113,25 @@ def test_state_modes(state_mode):
     assert not torch.allclose(policy.vlm(moved).tokens, prefix.tokens)
 
 
+def test_masked_state_token_is_invisible():
+    """Train-time state dropout: a masked state token must not reach the actions by any path."""
+    torch.manual_seed(0)
+    cfg = tiny_config("ear_iar", state_mode="continuous")
+    policy = ACoTPolicy(cfg).eval()
+    obs = make_observation(cfg, batch=2)
+    mask = torch.tensor([False, True])
+    hidden = dataclasses.replace(obs, state_mask=mask)
+    moved = dataclasses.replace(make_observation(cfg, batch=2, state=-obs.state), state_mask=mask)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    coarse = torch.randn(2, cfg.ref_horizon, cfg.action_dim)
+    a = policy.sample_actions(hidden, action_steps=2, ear_steps=2, noise=noise, coarse_noise=coarse)[
+        "actions"
+    ]
+    b = policy.sample_actions(moved, action_steps=2, ear_steps=2, noise=noise, coarse_noise=coarse)["actions"]
+    torch.testing.assert_close(a[0], b[0])  # masked: the state's value does not matter
+    assert not torch.allclose(a[1], b[1])  # visible: it does
+
+
 def test_bad_targets_are_rejected():
     cfg = tiny_config("ear")
     policy = ACoTPolicy(cfg)
@@ -122,3 +143,17 @@ def test_bad_targets_are_rejected():
         policy.compute_loss(obs, actions, None)
     with pytest.raises(ValueError, match="noise_draws"):
         policy.compute_loss(obs, actions, coarse, noise_draws=0)
+
+
+def test_conv_stem_keeps_the_token_grid_and_learns_from_pixels():
+    """The conv stem is a drop-in for the patch stem: same tokens per camera, gradients reach its first layer."""
+    torch.manual_seed(0)
+    base = tiny_config("ear_iar")
+    cfg = dataclasses.replace(base, vision=dataclasses.replace(base.vision, stem="conv"))
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=2)
+    assert policy.vlm(obs).tokens.shape == ACoTPolicy(base).vlm(obs).tokens.shape
+    actions, coarse = make_targets(cfg, batch=2)
+    policy.compute_loss(obs, actions, coarse)["loss"].backward()
+    first = policy.vlm.vision.patch_embedding.layers[0].weight
+    assert first.shape == (32, 3, 3, 3) and first.grad.abs().sum() > 0

@@ -121,3 +121,28 @@ def test_collate_builds_observation_and_keyed_flow_draws(parts, spec):
     assert ((batch["time"] > 0) & (batch["time"] <= 1)).all()
     alone = D.flow_draws([40], 0, model, 3)  # a sample's draws depend on its key only
     torch.testing.assert_close(alone["noise"], batch["noise"][3:6])
+
+
+def test_state_dropout_masks_a_keyed_fraction_of_state_tokens(parts, spec):
+    root, model, table, cache, norm = parts
+    plain = D.ChunkDataset(root, spec, model, norm, table, frame_cache=cache, augment=AugmentConfig(), seed=0)
+    drop = D.ChunkDataset(
+        root, spec, model, norm, table, frame_cache=cache, augment=AugmentConfig(), seed=0, state_dropout=0.5
+    )
+    assert "observation.state_mask" not in plain[(3, 0)]
+    keep = [bool(drop[(3, k)]["observation.state_mask"]) for k in range(200)]
+    assert 70 < sum(keep) < 130  # ~half of the samples solve the step from the cameras alone
+    assert keep == [bool(drop[(3, k)]["observation.state_mask"]) for k in range(200)]  # keyed, not random
+    # its own random stream: the images of a run with state dropout are those of a run without it
+    torch.testing.assert_close(drop[(3, 7)][model.image_keys[0]], plain[(3, 7)][model.image_keys[0]])
+    batch = D.Collate(model, seed=0, noise_draws=1)([drop[(3, k)] for k in range(8)])
+    assert batch["obs"].state_mask.tolist() == keep[:8]
+
+
+def test_state_dropout_needs_the_continuous_state_token(parts, spec):
+    root, model, table, cache, norm = parts
+    discrete = model_config_from_dict({**MODEL, "state_mode": "discrete", "max_token_len": 64})
+    with pytest.raises(ValueError, match="state_mode=continuous or state_dropout=0"):
+        D.ChunkDataset(
+            root, spec, discrete, norm, table, frame_cache=cache, augment=None, seed=0, state_dropout=0.1
+        )

@@ -19,7 +19,7 @@ def test_loss_decreases_on_a_fixed_batch_stream(tmp_path, make_job):
     losses = [v for _, v in history["loss"]]
     assert result["step"] == 40 and len(losses) == 4
     assert losses[-1] < 0.85 * losses[0]
-    assert {"val/loss", "val/action_mse", "val/gripper_accuracy", "val/action_magnitude"} <= history.keys()
+    assert {"val/loss", "val/action_mse", "val/gripper_accuracy", "val/camera_reliance"} <= history.keys()
     assert 0 <= history["val/gripper_accuracy"][-1][1] <= 1
 
 

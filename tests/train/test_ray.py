@@ -5,23 +5,33 @@ One local Ray instance serves the module; each `fit` still starts its own worker
 
 from __future__ import annotations
 
-import os
+import importlib.util
+import logging
 
 import pytest
 
 from acot.train.checkpoint import checkpoint_dirs
 from acot.train.config import RayConfig
-from acot.train.ray_trainer import run_ray_training
+from acot.train.ray_trainer import _NOISY_LOGGERS, run_ray_training, runtime_env
 from acot.train.tracking import read_history
 
 
 @pytest.fixture(scope="module")
 def ray_local(tmp_path_factory):
     ray = pytest.importorskip("ray")
-    env = {k: os.environ[k] for k in ("HF_LEROBOT_HOME", "HF_HUB_OFFLINE") if k in os.environ}
-    ray.init(address="local", num_cpus=2, include_dashboard=False, runtime_env={"env_vars": env})
+    ray.init(address="local", num_cpus=2, include_dashboard=False, runtime_env=runtime_env())
     yield
     ray.shutdown()
+
+
+def test_quieted_loggers_name_real_ray_modules():
+    """The setup hook silences loggers by module name: a Ray upgrade that moves the module must fail here."""
+    from acot.train.ray_trainer import quiet_ray_internals
+
+    for name in _NOISY_LOGGERS:
+        assert importlib.util.find_spec(name) is not None, name
+    quiet_ray_internals()
+    assert all(logging.getLogger(name).getEffectiveLevel() == logging.ERROR for name in _NOISY_LOGGERS)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,36 @@
+"""Validation metrics: the camera-reliance probe tells a policy that reads its cameras from one that cannot."""
+
+from __future__ import annotations
+
+import torch
+
+from acot.data.normalize import Normalizer
+from acot.data.stats import load_stats
+from acot.model.config import model_config_from_dict
+from acot.model.policy import ACoTPolicy
+from acot.train import data as D
+from acot.train.evaluate import evaluate
+from tests.train.conftest import MODEL, train_config
+
+
+def test_camera_reliance_is_zero_exactly_when_images_cannot_reach_the_actions(dataset, spec):
+    root, stats = dataset
+    model = model_config_from_dict(MODEL)
+    norm = Normalizer.from_stats(load_stats(stats))
+    table = D.EpisodeTable.load(root)
+    ds = D.ChunkDataset(root, spec, model, norm, table, frame_cache=None, augment=None, seed=0)
+    collate = D.Collate(model, seed=1, noise_draws=1)
+    batches = [collate([ds[(f, i)] for i, f in enumerate(frames)]) for frames in ([0, 35, 70, 105], [15, 50])]
+    torch.manual_seed(0)
+    policy = ACoTPolicy(model).eval()
+    cfg = train_config()
+
+    metrics = evaluate(policy, batches, spec, norm, cfg, None)
+    assert metrics["val/camera_reliance"] != 0.0  # random weights: the images move the loss (a little)
+
+    with torch.no_grad():  # no path from the pixels to the prefix: swapping images changes nothing
+        policy.vlm.projector.weight.zero_()
+        policy.vlm.projector.bias.zero_()
+    blind = evaluate(policy, batches, spec, norm, cfg, None)
+    assert blind["val/camera_reliance"] == 0.0
+    assert blind["val/action_flow"] > 0
