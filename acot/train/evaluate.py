@@ -51,29 +51,9 @@ def evaluate(
     for batch in batches:
         b = batch["actions"].shape[0]
         with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
-            out = policy.compute_loss(
-                batch["obs"],
-                batch["actions"],
-                batch["coarse_actions"],
-                1,
-                batch["action_is_pad"],
-                batch["coarse_is_pad"],
-                noise=batch["noise"],
-                coarse_noise=batch["coarse_noise"],
-                time=batch["time"],
-            )
+            out = _fixed_draw_loss(policy, batch, batch["obs"])
             if b > 1:
-                swapped = policy.compute_loss(
-                    _swap_cameras(batch["obs"]),
-                    batch["actions"],
-                    batch["coarse_actions"],
-                    1,
-                    batch["action_is_pad"],
-                    batch["coarse_is_pad"],
-                    noise=batch["noise"],
-                    coarse_noise=batch["coarse_noise"],
-                    time=batch["time"],
-                )
+                swapped = _fixed_draw_loss(policy, batch, _swap_cameras(batch["obs"]))
                 sums["swap_flow"] += swapped["action_flow"].item() * b
                 sums["swap_ref_flow"] += out["action_flow"].item() * b
                 sums["swap_n"] += b
@@ -115,6 +95,21 @@ def evaluate(
     if s["swap_n"]:
         metrics["val/camera_reliance"] = (s["swap_flow"] - s["swap_ref_flow"]) / s["swap_n"]
     return metrics
+
+
+def _fixed_draw_loss(policy: ACoTPolicy, batch: dict, obs: Observation) -> dict:
+    """compute_loss with the batch's own noise and flow time, so two calls differ only by `obs`."""
+    return policy.compute_loss(
+        obs,
+        batch["actions"],
+        batch["coarse_actions"],
+        1,
+        batch["action_is_pad"],
+        batch["coarse_is_pad"],
+        noise=batch["noise"],
+        coarse_noise=batch["coarse_noise"],
+        time=batch["time"],
+    )
 
 
 def _swap_cameras(obs: Observation) -> Observation:
