@@ -187,10 +187,11 @@ class ChunkDataset(Dataset):
         seed: int,
         state_dropout: float = 0.0,
     ):
-        if state_dropout > 0 and model.state_mode != "continuous":
+        if state_dropout > 0 and model.state_mode == "discrete":  # (state_mode none: nothing to drop)
             raise ValueError(
                 f"train.data.state_dropout={state_dropout} masks the continuous state token, but "
-                f"model.state_mode={model.state_mode!r}; use state_mode=continuous or state_dropout=0"
+                f"model.state_mode='discrete' writes the state into the prompt; use state_mode=continuous or "
+                f"train.data.state_dropout=0"
             )
         if (model.action_horizon, model.ref_horizon) != (spec.chunk.action_horizon, spec.chunk.ref_horizon):
             raise ValueError(

@@ -24,7 +24,7 @@ train:
     loader_workers: 1
     frame_cache: null        # null: decode once into <output>/frame_cache when <= cache_max_gib
     cache_max_gib: 4.0
-    state_dropout: 0.0       # fraction of samples whose state token is masked, so the cameras must carry them
+    state_dropout: 0.2       # state token masked on 20% of samples: else the policy copies the state, ignores the cameras
   checkpoint:
     every: 400
     keep_last: 2

@@ -142,7 +142,13 @@ def test_state_dropout_masks_a_keyed_fraction_of_state_tokens(parts, spec):
 def test_state_dropout_needs_the_continuous_state_token(parts, spec):
     root, model, table, cache, norm = parts
     discrete = model_config_from_dict({**MODEL, "state_mode": "discrete", "max_token_len": 64})
-    with pytest.raises(ValueError, match="state_mode=continuous or state_dropout=0"):
+    with pytest.raises(ValueError, match="use state_mode=continuous or train.data.state_dropout=0"):
         D.ChunkDataset(
             root, spec, discrete, norm, table, frame_cache=cache, augment=None, seed=0, state_dropout=0.1
         )
+    # a model without state (LIBERO's convention) trains with the shared default: nothing to drop
+    stateless = model_config_from_dict({**MODEL, "state_mode": "none"})
+    ds = D.ChunkDataset(
+        root, spec, stateless, norm, table, frame_cache=cache, augment=None, seed=0, state_dropout=0.2
+    )
+    assert D.Collate(stateless, seed=0, noise_draws=1)([ds[(3, k)] for k in range(4)])["obs"].state is None
