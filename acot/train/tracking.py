@@ -20,6 +20,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
+from acot.jsonio import write_json
+
 RUN_FILE = "mlflow_run.json"
 HISTORY_FILE = "history.jsonl"
 
@@ -101,8 +103,7 @@ def start_run(
 
     for i in range(0, len(items), 100):  # log_batch takes at most 100 params per call
         client.log_batch(run.info.run_id, params=[Param(k, v) for k, v in items[i : i + 100]])
-    record.parent.mkdir(parents=True, exist_ok=True)
-    record.write_text(json.dumps({"tracking_uri": uri, "run_id": run.info.run_id, "experiment": experiment}))
+    write_json(record, {"tracking_uri": uri, "run_id": run.info.run_id, "experiment": experiment})
     return run.info.run_id
 
 
