@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -81,3 +82,15 @@ def tracking_config(cfg: DictConfig):
         return tracking
     uri = os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
     return TrackingConfig(uri, tracking.experiment)
+
+
+def weights_digest(policy_dir: Path) -> str:
+    """sha256 of the policy's config, statistics and weights: a resumed log must belong to the same policy
+    (`acot rollout` keys its log with it; `acot serve` publishes it in its metadata frame)."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in Path(policy_dir).iterdir() if p.is_file()):
+        digest.update(path.name.encode())
+        with path.open("rb") as f:
+            while block := f.read(2**24):
+                digest.update(block)
+    return digest.hexdigest()

@@ -26,24 +26,13 @@ from acot.eval.results import ResultLog
 from acot.eval.rollout import RolloutConfig, evaluate
 from acot.eval.suites import build_suite
 from acot.jsonio import write_json
-from pipelines.common import dataset_spec, plain, required_path, tracking_config
+from pipelines.common import dataset_spec, plain, required_path, tracking_config, weights_digest
 from pipelines.serve import policy_settings
 
 log = logging.getLogger(__name__)
 
 # rollout.env.kind of a benchmark without a simulator (configs/rollout/agibot_g1.yaml): evaluated open loop.
 REAL_ROBOT = "real_robot"
-
-
-def weights_digest(policy_dir: Path) -> str:
-    """sha256 of the policy's config, statistics and weights: a resumed log must belong to the same policy."""
-    digest = hashlib.sha256()
-    for path in sorted(p for p in policy_dir.iterdir() if p.is_file()):
-        digest.update(path.name.encode())
-        with path.open("rb") as f:
-            while block := f.read(2**24):
-                digest.update(block)
-    return digest.hexdigest()
 
 
 def success_chart(metrics: dict[str, Any], title: str, path: Path) -> Path:
@@ -99,6 +88,28 @@ def _log_mlflow(
     T.finish_run(uri, run_id, artifacts)
 
 
+def _server_fingerprint(url: str, spec) -> dict[str, Any]:
+    """Fails fast on an unreachable or mismatched server; its metadata (weights digest included) keys the log."""
+    from acot.serve.client import ServerPolicy
+
+    remote = ServerPolicy(url)
+    try:
+        metadata = remote.metadata
+    except ConnectionError as e:  # at start-up, a wrong address or a server not started: the user's to fix
+        raise ValueError(str(e)) from e
+    finally:
+        remote.close()
+    served = (metadata.get("action_space"), metadata.get("action_dim"))
+    if served != (spec.action_space.kind, spec.action_space.dim):
+        raise ValueError(
+            f"the policy at {url} acts in {served[0]} x {served[1]} (benchmark {metadata.get('benchmark')}), "
+            f"benchmark {spec.name} in {spec.action_space.kind} x {spec.action_space.dim}: serve a policy "
+            f"trained for {spec.name}, or roll out on the benchmark it was trained for"
+        )
+    log.info("policy server %s: %s", url, metadata)
+    return {"url": url, **{k: v for k, v in metadata.items() if k != "aliases"}}
+
+
 def main(cfg: DictConfig) -> int:
     spec = dataset_spec(cfg)
     settings = plain(cfg.rollout)
@@ -125,6 +136,8 @@ def main(cfg: DictConfig) -> int:
         "seed": rollout.seed,
     }
     policy = None
+    if rollout.method == "server":
+        fingerprint.update(server=_server_fingerprint(rollout.server, spec))
     if rollout.method == "policy":
         policy_dir = required_path(cfg, "policy", exists=True, example="runs/sim/policy").resolve()
         inference, safety = policy_settings(cfg)

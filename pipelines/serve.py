@@ -15,7 +15,7 @@ from acot.configs import from_dict
 from acot.eval.policy_runner import InferenceConfig, PolicyRunner
 from acot.serve.safety import SafetyConfig
 from acot.serve.server import PolicyServer, ServerConfig
-from pipelines.common import dataset_spec, plain, required_path
+from pipelines.common import dataset_spec, plain, required_path, weights_digest
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +38,8 @@ def build_server(cfg: DictConfig) -> PolicyServer:
     inference, safety = policy_settings(cfg)
     runner = PolicyRunner.from_dir(policy_dir, dataset_spec(cfg), inference, safety)
     logger.info("policy %s on %s: %s", policy_dir, runner.device, runner.metadata)
-    return PolicyServer(runner, server_cfg)
+    # The digest lets `acot rollout rollout.method=server` key its resumable log to these exact weights.
+    return PolicyServer(runner, server_cfg, {"policy_sha256": weights_digest(policy_dir)})
 
 
 def main(cfg: DictConfig) -> int:

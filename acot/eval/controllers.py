@@ -20,7 +20,7 @@ import numpy as np
 from acot.data.spec import ActionSpace
 from acot.eval.envs.base import EpisodeSpec, EvalEnv, Obs
 
-METHODS = ("policy", "expert", "random")
+METHODS = ("policy", "server", "expert", "random")  # server: the policy behind `acot serve`
 
 # obs (policy features + "prompt"), seed -> the policy's output for one chunk
 PolicyCall = Callable[[dict[str, Any], int], dict[str, Any]]
@@ -81,9 +81,10 @@ class RandomController:
 
 
 def make_controller(method: str, space: ActionSpace, horizon: int, policy: PolicyCall | None) -> Controller:
-    if method == "policy":
+    if method in ("policy", "server"):
         if policy is None:
-            raise ValueError("rollout.method=policy needs a policy (pass policy=<dir>)")
+            need = "policy=<dir>" if method == "policy" else "rollout.server=ws://<host>:<port>"
+            raise ValueError(f"rollout.method={method} needs a policy (pass {need})")
         return PolicyController(policy)
     if method == "expert":
         return ExpertController()

@@ -11,6 +11,11 @@ Layout (workers=K):
       |        \\__ policy.infer.remote(obs, seed)      one call per action chunk
       '-- PolicyActor     (Ray async actor, 0 CPU / a GPU): gathers concurrent requests into one batch
 
+`rollout.method=server` replaces the policy actor by a running `acot serve` (the route of env workers whose
+simulator lives in another Python environment, and a closed-loop test of the deployed server): each
+EnvWorker holds its own acot.serve.client.ServerPolicy connection and sends the chunk seed along, so results
+equal an in-cluster run with `policy_batch=1` (the server infers one request at a time).
+
 Determinism: an episode's scene comes from its seed, each chunk's flow noise from (episode seed, chunk
 index), and the policy actor always runs the same batch shape (`batch_rows`, padded; see
 PolicyRunner.infer_batch), so a chunk does not depend on which requests shared its batch. Evaluations with
@@ -43,6 +48,7 @@ from acot.eval.envs.base import EpisodeSpec, EvalEnv, Suite, seeded_episodes
 from acot.eval.metrics import EpisodeResult
 from acot.eval.results import ResultLog
 from acot.eval.video import write_mp4
+from acot.serve.client import ServerPolicy
 
 logger = logging.getLogger(__name__)
 
@@ -61,7 +67,10 @@ class RolloutConfig:
     workers: int = 2  # env actors, 1 CPU each; 0: everything in this process, no Ray
     replan_steps: int = 5  # receding horizon: actions executed from each chunk before asking again
     seed: int = 1_000_000  # seed of trial 0 (trial i: seed + i); far from any collection seed
-    method: str = "policy"  # policy | expert | random (the reference rows)
+    method: str = (
+        "policy"  # policy | server (the same, behind `acot serve`) | expert | random (reference rows)
+    )
+    server: str | None = None  # method=server: ws://<host>:<port> of a running `acot serve`
     policy_batch: int | None = None  # the policy actor's fixed batch shape; None: one row per worker
     batch_wait_ms: float = 5.0  # how long the policy actor waits for a batch to fill
     videos_per_task: int = 2  # MP4s of the first n trials of each task
@@ -85,6 +94,11 @@ class RolloutConfig:
             raise ValueError(f"rollout.policy_batch must be >= 1 (or null), got {self.policy_batch}")
         if self.batch_wait_ms < 0:
             raise ValueError("rollout.batch_wait_ms must be >= 0")
+        if (self.method == "server") != (self.server is not None):
+            raise ValueError(
+                "rollout.method=server and rollout.server=ws://<host>:<port> go together "
+                f"(got method={self.method!r}, server={self.server!r})"
+            )
 
     @property
     def batch_rows(self) -> int:
@@ -175,6 +189,7 @@ class EnvWorker:
             handle = policy
             policy = lambda obs, seed: ray.get(handle.infer.remote(obs, seed))  # noqa: E731
         self.controller = make_controller(cfg.method, space, horizon, policy)
+        self._closable = policy if hasattr(policy, "close") else None  # a ServerPolicy's connection
         self.suite, self.cfg = suite, cfg
         self.video_dir = None if video_dir is None else Path(video_dir)
         self.video_key = video_key
@@ -205,6 +220,8 @@ class EnvWorker:
         for env in self._envs.values():
             env.close()
         self._envs.clear()
+        if self._closable is not None:
+            self._closable.close()
 
 
 class PolicyActor:
@@ -291,6 +308,9 @@ def evaluate(
     todo = deque(e for e in episodes if e.key not in log)
     if cfg.method == "policy" and policy is None:
         raise ValueError("rollout.method=policy needs a policy (pass policy=<dir>)")
+    # method=server: every env worker holds its own connection to the server (which batches nothing: one
+    # model behind a lock), instead of sharing the in-cluster policy actor.
+    remote = ServerPolicy(cfg.server) if cfg.method == "server" else None
     bar = tqdm(
         total=len(episodes), initial=len(episodes) - len(todo), desc=suite.name, disable=not cfg.progress
     )
@@ -299,7 +319,7 @@ def evaluate(
         if not todo:
             pass
         elif cfg.workers == 0:
-            call = LocalBatchCall(policy(), cfg.batch_rows) if cfg.method == "policy" else None
+            call = LocalBatchCall(policy(), cfg.batch_rows) if cfg.method == "policy" else remote
             worker = EnvWorker(*worker_args, call, video_dir, video_key)
             try:
                 for episode in todo:
@@ -308,7 +328,7 @@ def evaluate(
             finally:
                 worker.close()
         else:
-            _evaluate_ray(todo, cfg, log, worker_args, policy, video_dir, video_key, bar)
+            _evaluate_ray(todo, cfg, log, worker_args, policy, remote, video_dir, video_key, bar)
     finally:
         bar.close()
     missing = [e.key for e in episodes if e.key not in log]
@@ -322,6 +342,7 @@ def _evaluate_ray(
     log: ResultLog,
     worker_args: tuple,
     policy: Callable[[], BatchPolicy] | None,
+    remote: ServerPolicy | None,
     video_dir: str | Path | None,
     video_key: str | None,
     bar: tqdm,
@@ -344,7 +365,7 @@ def _evaluate_ray(
     env_actor = ray.remote(EnvWorker).options(num_cpus=1, max_restarts=0)
 
     def new_worker():
-        return env_actor.remote(*worker_args, policy_actor, video_dir, video_key)
+        return env_actor.remote(*worker_args, policy_actor or remote, video_dir, video_key)
 
     workers = [new_worker() for _ in range(min(cfg.workers, len(todo)))]
     last_task: list[str | None] = [None] * len(workers)

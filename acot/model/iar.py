@@ -55,7 +55,10 @@ class LearnedQueries(nn.Module):
         nn.init.normal_(self.queries, std=0.02)
 
     def forward(self, keys: Tensor, mask: Tensor) -> Tensor:  # -> [L, q, d], shared by the batch
-        return self.queries
+        # Through a view: its backward hands the parameter a gradient in the parameter's own strides. Used
+        # bare, the batch-broadcast einsum returns one strided (64, 1, 1) for a [L, 1, d] parameter, which
+        # DDP's gradient bucket (64, 64, 1) flags as "Grad strides do not match bucket view strides".
+        return self.queries.view(self.queries.shape)
 
 
 class MeanKeyQuery(nn.Module):

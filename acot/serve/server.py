@@ -1,12 +1,13 @@
 """Websocket policy server speaking openpi's protocol (see protocol.py), for robots and out-of-env evaluators.
 
-    policy = PolicyRunner.from_dir("runs/x/policy", spec)             # anything with .infer(obs) and .metadata
+    policy = PolicyRunner.from_dir("runs/x/policy", spec)   # anything with .infer(obs, seed=None) and .metadata
     with PolicyServer(policy, ServerConfig(port=8000)).start() as server:
         server.wait()                                                  # or: serve_forever()
 
 Per connection: the metadata frame, then request/reply pairs. A request is a map of observation keys
 (LeRobot feature names + "prompt"; `aliases` renames a client's keys, e.g. openpi's LIBERO client's
-"observation/image"); the reply is the policy's output plus `server_timing`. Whatever goes wrong with a
+"observation/image"; an optional integer `seed` fixes the chunk's flow noise, so a remote evaluation can
+reproduce a local one); the reply is the policy's output plus `server_timing`. Whatever goes wrong with a
 request (undecodable bytes, a wrong key or shape, a policy exception) is answered with a text frame naming
 the problem, which `WebsocketClientPolicy.infer` raises as RuntimeError, and the connection stays open.
 A frame over `max_message_bytes` is the exception: websockets cannot skip its payload, so that connection is
@@ -40,15 +41,17 @@ logger = logging.getLogger(__name__)
 
 PROTOCOL = "openpi-msgpack-numpy"
 HEALTH_PATH = "/healthz"
+SEED_KEY = "seed"  # optional request key: the chunk's noise seed, for reproducible remote evaluation
 
 
 class ServedPolicy(Protocol):
-    """What the server needs from a policy: one observation map in, a map of arrays out."""
+    """What the server needs from a policy: one observation map in, a map of arrays out; `seed` (when the
+    client sends one) fixes the chunk's flow noise."""
 
     @property
     def metadata(self) -> dict[str, Any]: ...
 
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]: ...
+    def infer(self, obs: dict[str, Any], seed: int | None = None) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -116,7 +119,12 @@ class LatencyLog:
 
 
 class PolicyServer:
-    def __init__(self, policy: ServedPolicy, config: ServerConfig | None = None):
+    def __init__(
+        self,
+        policy: ServedPolicy,
+        config: ServerConfig | None = None,
+        extra_metadata: Mapping[str, Any] | None = None,  # e.g. the weights digest `acot serve` publishes
+    ):
         self.policy = policy
         self.config = config or ServerConfig()
         self.latency = LatencyLog()
@@ -124,7 +132,12 @@ class PolicyServer:
         self._server: Server | None = None
         self._thread: threading.Thread | None = None
         self._metadata = packb(
-            {**policy.metadata, "protocol": PROTOCOL, "aliases": dict(self.config.aliases)}
+            {
+                **policy.metadata,
+                **(extra_metadata or {}),
+                "protocol": PROTOCOL,
+                "aliases": dict(self.config.aliases),
+            }
         )
 
     # -- lifecycle ----------------------------------------------------------------------------------
@@ -204,9 +217,10 @@ class PolicyServer:
         """One request -> the packed reply, or an error text. Never raises."""
         try:
             obs = self._decode(message)
+            seed = _pop_seed(obs)
             with self._infer_lock:
                 infer_start = time.perf_counter()
-                result = self.policy.infer(obs)
+                result = self.policy.infer(obs, seed=seed)
                 infer_ms = (time.perf_counter() - infer_start) * 1e3
             packed = packb({**result, "server_timing": {"infer_ms": infer_ms}})
         except ValueError as e:  # the client's fault: say what to fix
@@ -232,6 +246,18 @@ class PolicyServer:
         if bad:
             raise ProtocolError(f"observation keys must be strings, got {bad[0]!r}")
         return apply_aliases(obs, self.config.aliases)
+
+
+def _pop_seed(obs: dict[str, Any]) -> int | None:
+    """The optional `seed` key (our extension: openpi clients never send it) -> a non-negative int."""
+    if SEED_KEY not in obs:
+        return None
+    seed = obs.pop(SEED_KEY)
+    if isinstance(seed, np.ndarray) and seed.shape == ():
+        seed = seed[()]
+    if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**63:
+        raise ProtocolError(f"'{SEED_KEY}' must be an integer in [0, 2**63), got {seed!r}")
+    return int(seed)
 
 
 def _is_loopback(host: str) -> bool:

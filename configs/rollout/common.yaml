@@ -3,7 +3,8 @@ episodes: 30             # trials per task
 workers: 2               # Ray env actors, 1 CPU each (0: sequential, in this process)
 replan_steps: 5          # actions executed from each chunk before the policy is asked again (LIBERO: 5)
 seed: 1000000            # seed of trial 0; trial i uses seed + i (collection uses collect.seed + i)
-method: policy           # policy | expert | random (expert and random are the reference rows)
+method: policy           # policy | server | expert | random (expert and random are the reference rows)
+server: null             # method=server: ws://<host>:<port> of a running `acot serve` (env workers query it)
 policy_batch: null       # the policy actor's fixed batch shape (null: one row per worker); part of the results
 batch_wait_ms: 5.0
 videos_per_task: 2       # MP4s of the first trials of each task, logged to MLflow

@@ -3,7 +3,8 @@
 Install steps: acot/eval/envs/libero.py's docstring. Without ACOT_LIBERO_PYTHON these tests skip. They check
 what the fake in fake_libero.py can only assume: the observation keys and state layout, the orientation of
 both cameras after the dataset's 180-degree fix, the budgets and the env's horizon, and the whole
-`acot rollout benchmark=libero` path (Ray env worker -> LIBERO child process -> policy actor).
+`acot rollout benchmark=libero` path (Ray env worker -> LIBERO child process -> policy actor, or -> `acot
+serve` with rollout.method=server).
 """
 
 from __future__ import annotations
@@ -107,3 +108,18 @@ def test_acot_rollout_on_libero_spatial(tmp_path):
     assert metrics["episodes"] == 1 and metrics["max_steps"] == {"t00": 12}
     assert metrics["mean_episode_length"] == 12 and metrics["policy_latency_ms"]["n"] == 3  # ceil(12 / 5)
     assert (tmp_path / "run" / "videos" / "t00" / "0000.mp4").stat().st_size > 0
+
+    # The deployment route: the same policy behind `acot serve` (openpi protocol), the LIBERO env in its venv.
+    from pipelines.cli import compose
+    from pipelines.serve import build_server
+
+    flow = ["serve.inference.action_steps=2", "serve.inference.ear_steps=2"]
+    server = build_server(compose(["benchmark=libero", f"policy={policy}", "serve.port=0", *flow]))
+    with server.start():
+        served = [a for a in args if not a.startswith(("policy=", "output=", "rollout.dir="))]
+        served += ["rollout.method=server", f"rollout.server=ws://127.0.0.1:{server.port}"]
+        served += [f"output={tmp_path / 'served.json'}", f"rollout.dir={tmp_path / 'served'}"]
+        assert main(served) == 0
+        assert server.latency.requests == 3
+    remote = json.loads((tmp_path / "served.json").read_text())
+    assert remote["per_task"] == metrics["per_task"] and remote["mean_episode_length"] == 12

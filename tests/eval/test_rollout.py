@@ -11,6 +11,7 @@ import ray
 from acot.eval.metrics import EpisodeResult
 from acot.eval.results import ResultLog
 from acot.eval.rollout import LocalBatchCall, RolloutConfig, evaluate
+from acot.serve.server import PolicyServer, ServerConfig
 from tests.eval.fakes import SPACE, NoisyPController, ReachSuite, make_policy
 
 FINGERPRINT = {"suite": "reach", "policy": "p-controller"}
@@ -64,6 +65,31 @@ def test_ray_workers_give_the_sequential_results_despite_a_dead_worker(ray_local
     assert all(len(r.infer_ms) == r.chunks for r in results)  # timed by the policy actor
     lines = (tmp_path / "ray" / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 1 + 8  # header + each episode exactly once
+
+
+class _ServedPController:
+    """The fake policy behind `acot serve`'s server: one request at a time, seeded by the client."""
+
+    metadata = {"benchmark": "reach"}
+
+    def __init__(self):
+        self.policy = make_policy()
+
+    def infer(self, obs, seed=None):
+        return self.policy.infer_batch([obs], [seed])[0]
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_rollout_through_a_policy_server_gives_the_in_cluster_results(request, tmp_path, sequential, workers):
+    if workers:
+        request.getfixturevalue("ray_local")
+    served = _ServedPController()
+    with PolicyServer(served, ServerConfig(port=0)).start() as server:
+        url = f"ws://127.0.0.1:{server.port}"
+        results, _ = run(tmp_path, "served", workers=workers, method="server", server=url)
+    assert outcome(results) == sequential  # the chunk seeds travelled with the requests
+    assert len(served.policy.calls) == sum(r.chunks for r in results)  # every chunk came from the server
+    assert all(len(r.infer_ms) == r.chunks for r in results)  # the server's model time, per chunk
 
 
 @pytest.mark.slow
@@ -159,6 +185,8 @@ def test_policy_method_without_policy_is_an_error(tmp_path):
         ({"method": "human"}, "not one of"),
         ({"episodes": 0}, "episodes must be >= 1"),
         ({"workers": -1}, ">= 0"),
+        ({"method": "server"}, "rollout.method=server and rollout.server=ws://<host>:<port> go together"),
+        ({"server": "ws://127.0.0.1:8000"}, "go together"),
     ],
 )
 def test_config_errors(kwargs, problem):

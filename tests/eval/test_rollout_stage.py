@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import socket
 
 import pytest
 import torch
@@ -11,7 +12,9 @@ import torch
 from acot.model.policy import ACoTPolicy
 from acot.model.presets import tiny
 from acot.model.weights import save_policy
-from pipelines.cli import main
+from pipelines.cli import compose, main
+from pipelines.common import weights_digest
+from pipelines.serve import build_server
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +60,43 @@ def test_rollout_stage_on_lift(policy_dir, tmp_path, capsys):
     [log] = run_dir.glob("episodes-*.jsonl")
     lines = log.read_text().splitlines()
     assert len(lines) == 1 + 2 and json.loads(lines[0])["header"]["policy"]["sha256"]
+
+
+def test_rollout_stage_through_acot_serve_matches_the_in_process_run(policy_dir, tmp_path, capsys):
+    """The deployed server, evaluated closed loop: the same episodes as the in-process policy (batch 1), and a
+    log keyed to the served weights."""
+    flow = ["serve.inference.action_steps=2", "serve.inference.ear_steps=2"]
+    common = [
+        "rollout",
+        "benchmark=sim_lift",
+        "rollout.episodes=2",
+        "rollout.workers=0",
+        "rollout.progress=false",
+    ]
+    common += ["rollout.videos_per_task=0", "+rollout.env.max_steps.lift=12", *flow]
+    common += [f"mlflow.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}"]
+    local = [*common, f"policy={policy_dir}", "rollout.policy_batch=1"]
+    assert main([*local, f"output={tmp_path / 'local.json'}", f"rollout.dir={tmp_path / 'local'}"]) == 0
+    server = build_server(compose(["benchmark=sim_lift", f"policy={policy_dir}", "serve.port=0", *flow]))
+    with server.start():
+        remote = [*common, "rollout.method=server", f"rollout.server=ws://127.0.0.1:{server.port}"]
+        assert (
+            main([*remote, f"output={tmp_path / 'served.json'}", f"rollout.dir={tmp_path / 'served'}"]) == 0
+        )
+        assert server.latency.requests == 2 * 3  # every chunk of both episodes went through it
+    served, ours = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("served", "local"))
+    assert served["per_task"] == ours["per_task"]
+    assert served["clamped_chunk_fraction"] == ours["clamped_chunk_fraction"]
+    [log] = (tmp_path / "served").glob("episodes-*.jsonl")
+    header = json.loads(log.read_text().splitlines()[0])["header"]
+    assert header["server"]["policy_sha256"] == weights_digest(policy_dir) and "policy" not in header
+
+    with socket.socket() as s:  # nobody listens there: a user error, before any episode runs
+        s.bind(("127.0.0.1", 0))
+        url = f"ws://127.0.0.1:{s.getsockname()[1]}"
+    args = [*common, "rollout.method=server", f"rollout.server={url}", f"output={tmp_path / 'x.json'}"]
+    assert main(args) == 2
+    assert "cannot reach the policy server" in capsys.readouterr().err
 
 
 def test_rollout_stage_errors_are_user_errors(policy_dir, tmp_path, capsys):

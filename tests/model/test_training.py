@@ -90,6 +90,30 @@ def test_gradients_reach_exactly_the_unfrozen_parameters(variant, freeze):
     assert "decoder.experts.llm.layers.2.self_attn.k_proj.weight" in trainable or freeze.llm
 
 
+@pytest.mark.parametrize("extractor", ["downsample", "learnable_queries", "attention_pooling"])
+@pytest.mark.parametrize("stem", ["patch", "conv"])
+def test_gradients_come_in_the_parameters_own_layout(extractor, stem):
+    """DDP copies each gradient into a bucket view laid out like its parameter; a gradient in other strides
+    (even ones that only differ on a size-1 dim) costs a copy per step and a warning from every worker."""
+    torch.manual_seed(0)
+    cfg = tiny_config("ear_iar", state_mode="continuous")
+    cfg = dataclasses.replace(
+        cfg,
+        iar=dataclasses.replace(cfg.iar, extractor=extractor, num_queries=1),
+        vision=dataclasses.replace(cfg.vision, stem=stem),
+    )
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=2)
+    actions, coarse = make_targets(cfg, batch=2)
+    policy.compute_loss(obs, actions, coarse, noise_draws=2)["loss"].backward()
+    mismatched = {
+        n: (p.stride(), p.grad.stride())
+        for n, p in policy.named_parameters()
+        if p.grad is not None and p.grad.stride() != p.stride()
+    }
+    assert not mismatched
+
+
 def test_cast_frozen_stores_frozen_weights_in_bf16():
     cfg = tiny_config("ear", freeze=FreezeConfig(llm=True, embedder=True))
     policy = ACoTPolicy(cfg)

@@ -13,6 +13,7 @@ from acot.model.presets import tiny
 from acot.model.weights import save_policy
 from acot.serve.protocol import packb, unpackb
 from pipelines.cli import compose
+from pipelines.common import weights_digest
 from pipelines.serve import build_server
 
 
@@ -31,7 +32,8 @@ def test_build_server_from_config(tmp_path):
         and server.config.aliases["observation/image"] == "observation.images.front"
     )
     with server.start(), connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None) as ws:
-        assert unpackb(ws.recv(timeout=10))["benchmark"] == "libero"
+        metadata = unpackb(ws.recv(timeout=10))
+        assert metadata["benchmark"] == "libero" and metadata["policy_sha256"] == weights_digest(policy)
         rng = np.random.default_rng(0)
         ws.send(
             packb(

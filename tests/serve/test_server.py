@@ -48,6 +48,21 @@ def test_openpi_keys_and_ours_give_the_same_chunk(server, runner):
         assert unpackb(ws.recv(timeout=30))["actions"].shape == (6, ACTION_DIM)
 
 
+def test_a_seeded_request_gets_the_runners_seeded_chunk(server, runner):
+    """The optional `seed` key makes a remote chunk reproducible: what `acot rollout rollout.method=server`
+    relies on to match a local evaluation."""
+    obs = observation(np.random.default_rng(4))
+    ws, _ = _client(server)
+    with ws:
+        replies = []
+        for seed in (11, np.int64(11), 12):
+            ws.send(packb({**obs, "seed": seed}))
+            replies.append(unpackb(ws.recv(timeout=30))["actions"])
+    np.testing.assert_array_equal(replies[0], runner.infer(obs, seed=11)["actions"])
+    np.testing.assert_array_equal(replies[1], replies[0])
+    assert not np.array_equal(replies[2], replies[0])
+
+
 @pytest.mark.parametrize(
     ("mutate", "problem"),
     [
@@ -58,6 +73,9 @@ def test_openpi_keys_and_ours_give_the_same_chunk(server, runner):
         (lambda o: o.__setitem__(STATE, np.zeros(3)), "must be 5 numbers"),
         (lambda o: o.__setitem__(STATE, np.full(5, np.nan)), "NaN or inf"),
         (lambda o: o.__setitem__("observation/image", o[FRONT]), "arrives twice"),
+        (lambda o: o.__setitem__("seed", -1), "'seed' must be an integer in"),
+        (lambda o: o.__setitem__("seed", 1.5), "'seed' must be an integer in"),
+        (lambda o: o.__setitem__("seed", np.zeros(2, np.int64)), "'seed' must be an integer in"),
     ],
 )
 def test_bad_observation_gets_a_named_error_and_the_connection_stays(server, mutate, problem):
@@ -78,7 +96,7 @@ def test_policy_exception_is_reported_and_serving_goes_on(caplog):
         metadata = {}
         calls = 0
 
-        def infer(self, obs):
+        def infer(self, obs, seed=None):
             Flaky.calls += 1
             if Flaky.calls == 1:
                 raise RuntimeError("CUDA out of memory")
