@@ -86,9 +86,17 @@ class VisionConfig:
     # convolutions down to the same token grid (Xiao et al. 2021, "Early convolutions help transformers see
     # better"), for towers trained from scratch on little data, where a patch stem learns slowly.
     stem: str = "patch"
+    # Spatial-softmax keypoint tokens appended to each camera's grid (0: none, as in SigLIP): a small
+    # full-resolution conv net's heatmaps reduced to expected image coordinates (Levine et al. 2016), so a
+    # tower trained from scratch gets object positions at sub-patch precision from the first steps.
+    keypoints: int = 0
 
     def __post_init__(self) -> None:
         _check_choice("vision.stem", self.stem, VISION_STEMS)
+        if self.keypoints < 0:
+            raise ValueError(
+                f"vision.keypoints={self.keypoints}: use 0 (no keypoint tokens) or a count such as 16"
+            )
         if self.stem == "conv" and (self.patch_size < 2 or self.patch_size & (self.patch_size - 1)):
             raise ValueError(
                 f"vision.stem=conv halves the resolution per layer, so vision.patch_size must be a power of 2 "
@@ -228,7 +236,8 @@ class ModelConfig:
 
     @property
     def image_tokens(self) -> int:
-        return (self.image_size // self.vision.patch_size) ** 2
+        """Tokens per camera: the stem's grid plus the keypoint tokens."""
+        return (self.image_size // self.vision.patch_size) ** 2 + self.vision.keypoints
 
     def __post_init__(self) -> None:
         _check_choice("variant", self.variant, VARIANTS)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -85,6 +86,57 @@ class ConvStem(nn.Module):
         return self.layers(images)
 
 
+class KeypointTokens(nn.Module):
+    """[b, 3, S, S] -> [b, K, width]: K spatial-softmax keypoints (Levine et al. 2016, "End-to-end training
+    of deep visuomotor policies"), each embedded from its expected (y, x) in [-1, 1] plus a learned identity.
+
+    Two 3x3 convolutions at half resolution give K heatmaps; a softmax over each map (with a learned
+    temperature) weights the pixel coordinates. The coordinates are a smooth, sub-pixel function of where a
+    feature is, which a patch token (one vector per 16 px square) has to learn to encode from data.
+    """
+
+    def __init__(self, cfg: VisionConfig, channels: int = 32):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(3, channels, 3, stride=2, padding=1),
+            nn.GroupNorm(8, channels),
+            nn.GELU(),
+            nn.Conv2d(channels, channels, 3, padding=1),
+            nn.GroupNorm(8, channels),
+            nn.GELU(),
+            nn.Conv2d(channels, cfg.keypoints, 1),
+        )
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.coord_embedding = nn.Linear(2, cfg.width)
+        self.identity_embedding = nn.Embedding(cfg.keypoints, cfg.width)
+
+    def forward(self, images: Tensor) -> Tensor:
+        coords = spatial_soft_argmax(self.features(images), self.log_temperature.exp())  # [b, K, 2]
+        return self.coord_embedding(coords.to(images.dtype)) + self.identity_embedding.weight
+
+
+def spatial_soft_argmax(heat: Tensor, temperature: Tensor | float = 1.0) -> Tensor:
+    """heat [b, K, h, w] -> [b, K, 2]: the expected (y, x) of softmax(temperature * heat) over each map, pixel
+    centres spanning [-1, 1] (float32)."""
+    h, w = heat.shape[-2:]
+    weights = (heat.flatten(2).float() * temperature).softmax(dim=-1)  # [b, K, h * w]
+    ys = torch.linspace(-1.0, 1.0, h, device=heat.device)
+    xs = torch.linspace(-1.0, 1.0, w, device=heat.device)
+    grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"), dim=-1).reshape(h * w, 2)  # [h * w, (y, x)]
+    return weights @ grid
+
+
+class NoKeypoints(nn.Module):
+    """The SigLIP layout: no tokens beyond the grid."""
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        self.width = cfg.width
+
+    def forward(self, images: Tensor) -> Tensor:
+        return images.new_zeros(images.shape[0], 0, self.width)
+
+
 def build_stem(cfg: VisionConfig) -> nn.Module:
     if cfg.stem == "conv":
         return ConvStem(cfg)
@@ -92,7 +144,7 @@ def build_stem(cfg: VisionConfig) -> nn.Module:
 
 
 class SigLIP(nn.Module):
-    """images [b, 3, S, S] in [-1, 1] -> patch features [b, (S / patch)^2, width]."""
+    """images [b, 3, S, S] in [-1, 1] -> features [b, (S / patch)^2 + keypoints, width]."""
 
     def __init__(self, cfg: VisionConfig, image_size: int):
         super().__init__()
@@ -100,6 +152,7 @@ class SigLIP(nn.Module):
         num_patches = (image_size // cfg.patch_size) ** 2
         self.patch_embedding = build_stem(cfg)  # [b, 3, S, S] -> [b, width, S / patch, S / patch]
         self.position_embedding = nn.Embedding(num_patches, cfg.width)
+        self.keypoints = KeypointTokens(cfg) if cfg.keypoints else NoKeypoints(cfg)  # [b, K, width]
         self.layers = nn.ModuleList(SigLIPLayer(cfg) for _ in range(cfg.depth))
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=_LN_EPS)
 
@@ -110,7 +163,7 @@ class SigLIP(nn.Module):
                 "resize them at the observation boundary (Observation.from_batch does)."
             )
         x = self.patch_embedding(images).flatten(2).transpose(1, 2)  # [b, p, w]
-        x = x + self.position_embedding.weight
+        x = torch.cat([x + self.position_embedding.weight, self.keypoints(images)], dim=1)  # [b, p + K, w]
         for layer in self.layers:
             x = layer(x)
         return self.post_layernorm(x)

@@ -116,3 +116,5 @@ def test_vision_stem_choices_are_validated():
     with pytest.raises(ValueError, match="must be a power of 2"):
         VisionConfig(stem="conv", patch_size=14)
     assert VisionConfig(stem="conv", patch_size=16).stem == "conv"
+    with pytest.raises(ValueError, match="vision.keypoints=-1"):
+        VisionConfig(keypoints=-1)

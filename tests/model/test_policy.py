@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from acot.model.policy import ACoTPolicy
+from acot.model.siglip import spatial_soft_argmax
 from tests.model.helpers import VARIANTS, make_observation, make_targets, tiny_config
 
 
@@ -157,3 +158,54 @@ def test_conv_stem_keeps_the_token_grid_and_learns_from_pixels():
     policy.compute_loss(obs, actions, coarse)["loss"].backward()
     first = policy.vlm.vision.patch_embedding.layers[0].weight
     assert first.shape == (32, 3, 3, 3) and first.grad.abs().sum() > 0
+
+
+def test_spatial_soft_argmax_matches_a_loop_reference():
+    torch.manual_seed(0)
+    heat = torch.randn(2, 3, 5, 7)
+    got = spatial_soft_argmax(heat, 2.0)
+    ys, xs = torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 7)
+    for b in range(2):
+        for k in range(3):
+            p = torch.softmax(2.0 * heat[b, k].flatten(), 0).view(5, 7)
+            expected = torch.stack([(p.sum(1) * ys).sum(), (p.sum(0) * xs).sum()])
+            torch.testing.assert_close(got[b, k], expected)
+    peak = torch.full((1, 1, 5, 7), -1e4)
+    peak[0, 0, 4, 1] = 0.0  # a single hot pixel: bottom row, second column
+    torch.testing.assert_close(spatial_soft_argmax(peak)[0, 0], torch.tensor([1.0, -2 / 3]))
+
+
+def test_keypoint_tokens_follow_the_object_and_extend_each_cameras_tokens():
+    """K extra tokens per camera; their coordinates move with a bright square, which patch tokens only
+    encode through learned weights."""
+    torch.manual_seed(0)
+    base = tiny_config("ear_iar")
+    cfg = dataclasses.replace(base, vision=dataclasses.replace(base.vision, keypoints=4))
+    assert cfg.image_tokens == base.image_tokens + 4
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=2)
+    tokens = policy.vlm(obs).tokens
+    assert tokens.shape[1] == ACoTPolicy(base).vlm(obs).tokens.shape[1] + 4 * len(cfg.image_keys)
+    actions, coarse = make_targets(cfg, batch=2)
+    policy.compute_loss(obs, actions, coarse)["loss"].backward()
+    keypoints = policy.vlm.vision.keypoints
+    assert keypoints.features[0].weight.grad.abs().sum() > 0 and keypoints.log_temperature.grad != 0
+
+    with torch.no_grad():  # a feature map that is the image's brightness: keypoint = brightest spot
+        for conv in (keypoints.features[0], keypoints.features[3], keypoints.features[6]):
+            conv.weight.zero_(), conv.bias.zero_()
+        keypoints.features[0].weight[:, :, 1, 1] = (
+            1.0  # every channel: sum of the 3 colours at the centre tap
+        )
+        keypoints.features[3].weight[:, :, 1, 1] = torch.eye(32)
+        keypoints.features[6].weight[:, :, 0, 0] = 1.0 / 32
+        keypoints.log_temperature.fill_(3.0)
+        coords = []
+        for row, col in [(2, 2), (24, 20)]:
+            image = -torch.ones(1, 3, 32, 32)
+            image[..., row : row + 6, col : col + 6] = 1.0
+            coords.append(
+                spatial_soft_argmax(keypoints.features(image), keypoints.log_temperature.exp())[0, 0]
+            )
+    (y0, x0), (y1, x1) = coords
+    assert y0 < -0.5 and x0 < -0.5 and y1 > 0.4 and x1 > 0.1, coords
