@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 from tqdm import tqdm
 
+from acot.data.images import fix_images
 from acot.data.raw_hdf5 import read_demo_file
 from acot.data.spec import ACTION, IMAGE_PREFIX, STATE, DatasetSpec
 
@@ -51,20 +51,6 @@ def lerobot_features(spec: DatasetSpec, state_dim: int | None) -> dict:
         features[STATE] = {"dtype": "float32", "shape": (state_dim,), "names": None}
     features[ACTION] = {"dtype": "float32", "shape": (spec.action_space.dim,), "names": None}
     return features
-
-
-def fix_images(images: np.ndarray, spec: DatasetSpec) -> np.ndarray:
-    """[T, H, W, 3] uint8 raw frames -> upright frames at ``spec.image_size``."""
-    if images.ndim != 4 or images.shape[-1] != 3:
-        raise ValueError(f"expected [T, H, W, 3] RGB frames, got shape {images.shape}")
-    if spec.features.image_fix == "rotate180":
-        images = images[:, ::-1, ::-1]
-    elif spec.features.image_fix == "flip_vertical":
-        images = images[:, ::-1]
-    h, w = spec.image_size
-    if images.shape[1:3] != (h, w):
-        images = np.stack([np.asarray(Image.fromarray(f).resize((w, h), Image.BILINEAR)) for f in images])
-    return np.ascontiguousarray(images, dtype=np.uint8)
 
 
 def episode_frames(

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from acot.data.convert import fix_images
+from acot.data.images import fix_images
 from acot.data.spec import IMAGE_PREFIX, STATE, DatasetSpec
 
 Obs = dict[str, np.ndarray]

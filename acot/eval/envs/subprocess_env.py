@@ -7,8 +7,9 @@ in their own venv, in a child process, and the Ray env worker here holds a proxy
     raw = env.call("reset", 7, 0)          # any method of the remote object, args/results msgpack-numpy
 
 The child runs `python -m acot.eval.envs.subprocess_env <module:factory> <json kwargs>` with this repository
-on PYTHONPATH; it needs only numpy and msgpack besides the simulator, since the modules it imports
-(this one, acot.serve.protocol and the raw env's module) import nothing else of acot. Frames are a 4-byte
+on PYTHONPATH; it needs only numpy, msgpack and Pillow besides the simulator, since the modules it imports
+(this one, acot.serve.protocol, the raw env's module and acot.data.spec / images) import nothing heavier
+(tests/eval/test_env_imports.py pins it). Frames are a 4-byte
 length + one msgpack value. The child's stdout is moved to stderr and its stdin to /dev/null before the
 factory runs, so a simulator that prints or prompts cannot corrupt the protocol. A child that dies takes the proxy with it (`EnvProcessDied`): the
 Ray worker holding it then dies too, and rollout.py re-runs the episode on a fresh worker.
