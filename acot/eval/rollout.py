@@ -67,9 +67,7 @@ class RolloutConfig:
     workers: int = 2  # env actors, 1 CPU each; 0: everything in this process, no Ray
     replan_steps: int = 5  # receding horizon: actions executed from each chunk before asking again
     seed: int = 1_000_000  # seed of trial 0 (trial i: seed + i); far from any collection seed
-    method: str = (
-        "policy"  # policy | server (the same, behind `acot serve`) | expert | random (reference rows)
-    )
+    method: str = "policy"  # policy | server (the policy behind `acot serve`) | expert | random
     server: str | None = None  # method=server: ws://<host>:<port> of a running `acot serve`
     policy_batch: int | None = None  # the policy actor's fixed batch shape; None: one row per worker
     batch_wait_ms: float = 5.0  # how long the policy actor waits for a batch to fill

@@ -126,17 +126,6 @@ def spatial_soft_argmax(heat: Tensor, temperature: Tensor | float = 1.0) -> Tens
     return weights @ grid
 
 
-class NoKeypoints(nn.Module):
-    """The SigLIP layout: no tokens beyond the grid."""
-
-    def __init__(self, cfg: VisionConfig):
-        super().__init__()
-        self.width = cfg.width
-
-    def forward(self, images: Tensor) -> Tensor:
-        return images.new_zeros(images.shape[0], 0, self.width)
-
-
 def build_stem(cfg: VisionConfig) -> nn.Module:
     if cfg.stem == "conv":
         return ConvStem(cfg)
@@ -152,7 +141,9 @@ class SigLIP(nn.Module):
         num_patches = (image_size // cfg.patch_size) ** 2
         self.patch_embedding = build_stem(cfg)  # [b, 3, S, S] -> [b, width, S / patch, S / patch]
         self.position_embedding = nn.Embedding(num_patches, cfg.width)
-        self.keypoints = KeypointTokens(cfg) if cfg.keypoints else NoKeypoints(cfg)  # [b, K, width]
+        self.keypoints = (
+            KeypointTokens(cfg) if cfg.keypoints else None
+        )  # [b, K, width]; None: SigLIP's layout
         self.layers = nn.ModuleList(SigLIPLayer(cfg) for _ in range(cfg.depth))
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=_LN_EPS)
 
@@ -163,7 +154,9 @@ class SigLIP(nn.Module):
                 "resize them at the observation boundary (Observation.from_batch does)."
             )
         x = self.patch_embedding(images).flatten(2).transpose(1, 2)  # [b, p, w]
-        x = torch.cat([x + self.position_embedding.weight, self.keypoints(images)], dim=1)  # [b, p + K, w]
+        x = x + self.position_embedding.weight
+        if self.keypoints is not None:
+            x = torch.cat([x, self.keypoints(images)], dim=1)  # [b, p + K, w]
         for layer in self.layers:
             x = layer(x)
         return self.post_layernorm(x)

@@ -51,9 +51,9 @@ def evaluate(
     for batch in batches:
         b = batch["actions"].shape[0]
         with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
-            out = _fixed_draw_loss(policy, batch, batch["obs"])
+            out = fixed_draw_loss(policy, batch)
             if b > 1:
-                swapped = _fixed_draw_loss(policy, batch, _swap_cameras(batch["obs"]))
+                swapped = fixed_draw_loss(policy, batch, _swap_cameras(batch["obs"]))
                 sums["swap_flow"] += swapped["action_flow"].item() * b
                 sums["swap_ref_flow"] += out["action_flow"].item() * b
                 sums["swap_n"] += b
@@ -97,10 +97,11 @@ def evaluate(
     return metrics
 
 
-def _fixed_draw_loss(policy: ACoTPolicy, batch: dict, obs: Observation) -> dict:
-    """compute_loss with the batch's own noise and flow time, so two calls differ only by `obs`."""
+def fixed_draw_loss(policy: ACoTPolicy, batch: dict, obs: Observation | None = None) -> dict:
+    """compute_loss on a collated batch with its own noise and flow time (deterministic), optionally with
+    another observation, so two calls differ only by `obs`."""
     return policy.compute_loss(
-        obs,
+        batch["obs"] if obs is None else obs,
         batch["actions"],
         batch["coarse_actions"],
         1,

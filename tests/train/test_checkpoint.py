@@ -10,6 +10,7 @@ import torch
 from acot.model.policy import ACoTPolicy
 from acot.model.weights import load_policy, save_policy
 from acot.train.checkpoint import checkpoint_dirs, export_weights, latest_checkpoint
+from acot.train.evaluate import fixed_draw_loss
 from acot.train.loop import Dist, build_data, build_state, train
 
 
@@ -25,17 +26,7 @@ def _outputs(policy, batch):
     torch.manual_seed(0)
     policy.eval()
     with torch.no_grad():
-        loss = policy.compute_loss(
-            batch["obs"],
-            batch["actions"],
-            batch["coarse_actions"],
-            1,
-            batch["action_is_pad"],
-            batch["coarse_is_pad"],
-            noise=batch["noise"],
-            coarse_noise=batch["coarse_noise"],
-            time=batch["time"],
-        )["loss"]
+        loss = fixed_draw_loss(policy, batch)["loss"]
         sampled = policy.sample_actions(
             batch["obs"], 3, 3, noise=batch["noise"], coarse_noise=batch["coarse_noise"]
         )
