@@ -10,7 +10,7 @@ convert:
 model:
   preset: small
 train:
-  steps: 1600
+  steps: 3000
   global_batch_size: 32
   seed: 0
   optim:

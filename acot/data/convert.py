@@ -31,12 +31,21 @@ log = logging.getLogger(__name__)
 class ConvertConfig:
     repo_id: str = "local/dataset"
     workers: int = 2  # parallel Ray tasks (one raw file each); 1 converts in-process
+    # Camera video encoding (LeRobot's defaults: libsvtav1, yuv420p, crf 30). At 64 px those move a 4x4 px
+    # object's centroid by ~0.8 px and halve its colour resolution, so the `sim` config stores H.264 4:4:4
+    # at crf 0 (lossless up to the RGB->YUV rounding, ~3x the bytes: 1.7 KB per 64 px frame).
     video_codec: str = "libsvtav1"
+    pix_fmt: str = "yuv420p"
+    crf: int | None = 30  # None: the codec's default
     overwrite: bool = False
 
     def __post_init__(self):
         if self.workers < 1:
             raise ValueError(f"convert.workers must be >= 1, got {self.workers}")
+        if self.crf is not None and not 0 <= self.crf <= 63:
+            raise ValueError(
+                f"convert.crf must be in [0, 63] (lower is better quality) or null, got {self.crf}"
+            )
         if "/" not in self.repo_id:
             raise ValueError(f"repo_id must look like 'owner/name', got {self.repo_id!r}")
 
@@ -117,7 +126,7 @@ def convert_file(path: Path, shard_root: Path, spec: DatasetSpec, cfg: ConvertCo
                 features=lerobot_features(spec, state_dim),
                 root=shard_root,
                 use_videos=True,
-                rgb_encoder=RGBEncoderConfig(vcodec=cfg.video_codec),
+                rgb_encoder=RGBEncoderConfig(vcodec=cfg.video_codec, pix_fmt=cfg.pix_fmt, crf=cfg.crf),
                 video_backend="pyav",
             )
         for t in range(len(frames[ACTION])):

@@ -4,7 +4,8 @@ Guidance sources (keys of the `guides` dict): "explicit" = Z_ex, the coarse traj
 `in_proj` [b, H_ref, w_ear]; "implicit" = Z_im, the IAR tokens [b, L, w_act]. With both, each cross-attention
 result s is concatenated with the action tokens and projected 2w -> w, the two branches are concatenated
 and fused by self-attention (2w -> w). With one source the fusion is an MLP over concat(action, s).
-The variant picks the module (`build_guidance`); the policy never branches on it.
+The variant picks the module (`build_guidance`); the policy never branches on it. `agp.skip` wraps it as
+tokens + guidance(tokens) (`Skip`), an identity path at initialisation for models trained from scratch.
 """
 
 from __future__ import annotations
@@ -100,6 +101,17 @@ class DualGuidance(nn.Module):
         return self.fusion(fused, fused)
 
 
+class Skip(nn.Module):
+    """tokens + inner(tokens, guides): the guidance as a residual update of the action tokens."""
+
+    def __init__(self, inner: nn.Module):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, tokens: Tensor, guides: dict[str, Tensor]) -> Tensor:
+        return tokens + self.inner(tokens, guides)
+
+
 def build_guidance(cfg: ModelConfig) -> nn.Module:
     width, heads = cfg.action_expert.width, cfg.agp.num_heads
     builders = {
@@ -108,4 +120,5 @@ def build_guidance(cfg: ModelConfig) -> nn.Module:
         "iar": lambda: SingleGuidance("implicit", width, width, heads),
         "ear_iar": lambda: DualGuidance(width, cfg.ear_expert.width, heads),
     }
-    return builders[cfg.variant]()
+    guidance = builders[cfg.variant]()
+    return Skip(guidance) if cfg.agp.skip and cfg.variant != "baseline" else guidance

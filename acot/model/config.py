@@ -18,11 +18,13 @@ VARIANTS = ("baseline", "ear", "iar", "ear_iar")
 STATE_MODES = ("none", "discrete", "continuous")
 VISION_STEMS = ("patch", "conv")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
-TOKENIZERS = ("bytes", "sentencepiece")
+TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
+# ids 0..2 as above, then 4096 hash buckets of lower-cased words and punctuation (tokenizer.WordHashTokenizer).
+WORD_VOCAB_SIZE = 3 + 4096
 
 
 def _check_choice(name: str, value: str, options: Sequence[str]) -> None:
@@ -118,7 +120,9 @@ class VisionConfig:
 
 @dataclass(frozen=True)
 class TokenizerConfig:
-    """`bytes`: no-download UTF-8 byte tokenizer; `sentencepiece`: a local PaliGemma `tokenizer.model`."""
+    """No-download tokenizers for models trained from scratch: `bytes` (one token per UTF-8 byte) or `words`
+    (one per word, hashed into `vocab_size - 3` buckets: ~4x shorter prompts); `sentencepiece`: a local
+    PaliGemma `tokenizer.model`."""
 
     kind: str = "sentencepiece"
     path: str | None = None
@@ -131,6 +135,11 @@ class TokenizerConfig:
             raise ValueError(
                 f"tokenizer.vocab_size={self.vocab_size} is too small for the byte tokenizer; "
                 f"set it to at least {BYTE_VOCAB_SIZE}."
+            )
+        if self.kind == "words" and self.vocab_size < 3 + 256:
+            raise ValueError(
+                f"tokenizer.vocab_size={self.vocab_size} leaves too few hash buckets for the word tokenizer "
+                f"(distinct words would collide); use at least {3 + 256}, e.g. {WORD_VOCAB_SIZE}."
             )
 
 
@@ -160,6 +169,11 @@ class AGPConfig:
     """Action-Guided Prediction: cross-attention of noisy action tokens to Z_ex / Z_im, then fusion."""
 
     num_heads: int = 4
+    # Add the action tokens back after the fusion (tokens + fusion(...)). The official fusion has no such
+    # path: its freshly initialised projections and the self-attention over the H action tokens (uniform at
+    # init) hand the expert a near-constant, ~100x shrunk input, so an expert trained from scratch first has
+    # to relearn which noisy action is which. Off for the official shape; on for `small`.
+    skip: bool = False
 
     def __post_init__(self) -> None:
         _check_positive("AGPConfig", num_heads=self.num_heads)

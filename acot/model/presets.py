@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 from acot.model.config import (
     BYTE_VOCAB_SIZE,
+    WORD_VOCAB_SIZE,
     FreezeConfig,
     GemmaConfig,
     IARConfig,
@@ -22,22 +23,24 @@ def full() -> ModelConfig:
 
 
 def small() -> ModelConfig:
-    """~8M parameters, two 64x64 cameras, trained from scratch by the embedded pipeline on 2 CPU cores.
+    """~4M parameters, two 64x64 cameras, trained from scratch by the embedded pipeline on 2 CPU cores.
 
-    Sized by what the 15-minute CPU budget buys: ~70 samples/s on 2 workers, ~1.7k steps of 32. Depth 3
-    keeps one IAR projector group of 3 layers as in the official model; 16 px patches (16 tokens per camera)
-    make the prefix short, and a 48-token prompt holds the longest `sim` instruction in bytes. The earlier
-    28M shape (width 384, depth 6, 8 px patches) ran ~5x slower per sample here and reached 0% success in
-    the same budget.
+    Sized by what the 15-minute CPU budget buys, because on `sim` closed-loop success follows the number of
+    samples seen more than the model's size: Lift-only, the earlier 8M shape (LLM width 256, experts 192,
+    48 byte tokens) lifted 28/30 after 2400 steps in 20 min; this shape, at ~140 samples/s on 2 workers
+    (2x), 24/30 after the same 2400 steps in 10.6 min. Depth 3 keeps one IAR projector group of 3 layers as
+    in the official model; 16 px patches (16 tokens per camera) and word tokens (12 for the longest `sim`
+    instruction, 43 as bytes) keep the prefix short. The 28M shape before that (width 384, depth 6, 8 px
+    patches) ran ~5x slower per sample than the 8M one and reached 0% in the budget.
     """
-    llm = GemmaConfig(width=256, depth=3, mlp_dim=768, num_heads=4, num_kv_heads=1, head_dim=64)
-    expert = GemmaConfig(width=192, depth=3, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=64)
+    llm = GemmaConfig(width=128, depth=3, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=32)
+    expert = GemmaConfig(width=128, depth=3, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=32)
     return ModelConfig(
         action_dim=7,
         state_dim=9,
         image_size=64,
-        max_token_len=48,
-        tokenizer=TokenizerConfig(kind="bytes", vocab_size=BYTE_VOCAB_SIZE),
+        max_token_len=16,
+        tokenizer=TokenizerConfig(kind="words", vocab_size=WORD_VOCAB_SIZE),
         vision=VisionConfig(patch_size=16, width=128, depth=2, mlp_dim=384, num_heads=2),
         llm=llm,
         ear_expert=expert,

@@ -1,7 +1,9 @@
 """Prompt tokenizers and the pi0 / pi0.5 prompt formats.
 
-Two tokenizers behind one small protocol: PaliGemma's SentencePiece model from a local file (full model)
-and a no-download UTF-8 byte tokenizer (tiny / small models trained from scratch).
+Three tokenizers behind one small protocol: PaliGemma's SentencePiece model from a local file (full model)
+and two no-download ones for models trained from scratch: UTF-8 bytes (tiny) and hashed words (small, where
+every prompt token is a row through the whole LLM: "pick up the soda can and put it in its bin" is 43 byte
+tokens but 12 word tokens).
 
 Prompt format (openpi): without state `<bos> task "\\n"`; with discrete state (pi0.5) the normalised state
 is cut into 256 bins over [-1, 1] and written into the text: `<bos> "Task: {task}, State: 12 200 ...;\\nAction: "`.
@@ -9,7 +11,9 @@ is cut into 256 bins over [-1, 1] and written into the text: `<bos> "Task: {task
 
 from __future__ import annotations
 
+import re
 import warnings
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
@@ -44,6 +48,37 @@ class ByteTokenizer:
         return bytes(i - self._offset for i in ids if i >= self._offset).decode("utf-8", errors="replace")
 
 
+class WordHashTokenizer:
+    """ids: 0 pad, 1 bos, 2 eos, 3 + crc32(piece) mod (vocab_size - 3) for each lower-cased word or punctuation
+    mark. Stateless (no vocabulary file travels with a checkpoint) and stable across processes and Python
+    versions (crc32, not ``hash``). Two distinct words share an id with probability ~1/4096 per pair, harmless
+    for instruction sets of a few hundred words; `collisions` lists them for a given set of prompts."""
+
+    pad_id, bos_id, eos_id = 0, 1, 2
+    _offset = 3
+    _pieces = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
+
+    def __init__(self, vocab_size: int):
+        if vocab_size <= self._offset:
+            raise ValueError(f"the word tokenizer needs vocab_size > {self._offset}, got {vocab_size}")
+        self.vocab_size = vocab_size
+        self._buckets = vocab_size - self._offset
+
+    def pieces(self, text: str) -> list[str]:
+        return self._pieces.findall(text.lower())
+
+    def encode(self, text: str) -> list[int]:
+        return [self._offset + zlib.crc32(p.encode("utf-8")) % self._buckets for p in self.pieces(text)]
+
+    def collisions(self, texts: Sequence[str]) -> dict[int, list[str]]:
+        """Ids that more than one distinct piece of ``texts`` maps to."""
+        owners: dict[int, set[str]] = {}
+        for text in texts:
+            for piece, i in zip(self.pieces(text), self.encode(text), strict=True):
+                owners.setdefault(i, set()).add(piece)
+        return {i: sorted(p) for i, p in owners.items() if len(p) > 1}
+
+
 class SentencePieceTokenizer:
     def __init__(self, path: str | Path):
         import sentencepiece
@@ -71,6 +106,8 @@ class SentencePieceTokenizer:
 def build_tokenizer(cfg: TokenizerConfig) -> PromptTokenizer:
     if cfg.kind == "bytes":
         tokenizer: PromptTokenizer = ByteTokenizer()
+    elif cfg.kind == "words":
+        tokenizer = WordHashTokenizer(cfg.vocab_size)
     else:
         if cfg.path is None:
             raise ValueError(

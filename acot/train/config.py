@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 Schedule = Literal["constant", "cosine"]
+TaskSampling = Literal["frames", "tasks"]
 Precision = Literal["auto", "float32", "bfloat16"]
 Parallel = Literal["ddp", "fsdp2"]
 
@@ -84,8 +85,16 @@ class DataConfig:
     # learns to copy it and ignores the cameras (measured on `sim`: shuffling the images across a batch left
     # its held-out error unchanged), so part of the batch must be solved from the images alone.
     state_dropout: float = 0.0
+    # What each training sample is drawn uniformly over: `frames` (a task's share of the batch is its share of
+    # the frames, so long tasks dominate) or `tasks` (each task an equal share, its frames uniform within).
+    task_sampling: TaskSampling = "frames"
 
     def __post_init__(self):
+        if self.task_sampling not in ("frames", "tasks"):
+            raise ValueError(
+                f"train.data.task_sampling={self.task_sampling!r}; use 'frames' (uniform over frames) or "
+                "'tasks' (an equal share per task)"
+            )
         if not 0 <= self.state_dropout < 1:
             raise ValueError(f"train.data.state_dropout must be in [0, 1), got {self.state_dropout}")
         if not 0 <= self.val_fraction < 1:

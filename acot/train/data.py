@@ -108,16 +108,28 @@ def split_episodes(episodes: np.ndarray, val_fraction: float, seed: int) -> tupl
 class StepSampler:
     """Micro-batches of ``(frame, key)`` for one rank, from ``start_step`` to ``steps``.
 
-    The training stream is epoch after epoch of seeded permutations of ``frames``; step ``s`` owns stream
-    positions ``[s * B, (s + 1) * B)`` and micro-batch ``m`` of ``layout`` a contiguous slice of them.
+    The training stream is epoch after epoch of ``len(frames)`` seeded draws; step ``s`` owns stream positions
+    ``[s * B, (s + 1) * B)`` and micro-batch ``m`` of ``layout`` a contiguous slice of them. An epoch is a
+    permutation of ``frames``, or, given ``weights`` (one per frame), that many draws with replacement in
+    proportion to them (``task_weights`` makes the per-task-equal ones).
     """
 
     def __init__(
-        self, frames: np.ndarray, layout: BatchLayout, rank: int, seed: int, start_step: int, steps: int
+        self,
+        frames: np.ndarray,
+        layout: BatchLayout,
+        rank: int,
+        seed: int,
+        start_step: int,
+        steps: int,
+        weights: np.ndarray | None = None,
     ):
         if len(frames) == 0:
             raise ValueError("no training frames: the dataset is empty or every episode is held out")
-        self.frames, self.layout, self.rank = frames, layout, rank
+        if weights is not None:
+            assert weights.shape == frames.shape and (weights >= 0).all() and weights.sum() > 0
+            weights = weights / weights.sum()
+        self.frames, self.layout, self.rank, self.weights = frames, layout, rank, weights
         self.seed, self.start_step, self.steps = seed, start_step, steps
         self._epoch, self._perm = -1, frames
 
@@ -125,7 +137,11 @@ class StepSampler:
         epoch, offset = divmod(position, len(self.frames))
         if epoch != self._epoch:
             self._epoch = epoch
-            self._perm = self.frames[np.random.default_rng([self.seed, epoch]).permutation(len(self.frames))]
+            rng = np.random.default_rng([self.seed, epoch])
+            if self.weights is None:
+                self._perm = self.frames[rng.permutation(len(self.frames))]
+            else:
+                self._perm = rng.choice(self.frames, size=len(self.frames), p=self.weights)
         return int(self._perm[offset])
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
@@ -137,6 +153,12 @@ class StepSampler:
 
     def __len__(self) -> int:
         return (self.steps - self.start_step) * self.layout.accumulation
+
+
+def task_weights(task_index: np.ndarray) -> np.ndarray:
+    """Per-frame sampling weights giving every task the same total: 1 / (its number of frames)."""
+    _, inverse, counts = np.unique(task_index, return_inverse=True, return_counts=True)
+    return 1.0 / counts[inverse]
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -29,10 +29,9 @@ class EMA:
 
     @torch.no_grad()
     def update(self, model: nn.Module, step: int) -> None:
-        weight = 1.0 - self.decay_at(step)
-        for name, p in model.named_parameters():
-            if name in self.shadow:
-                self.shadow[name].lerp_(p.detach().float(), weight)
+        params = dict(model.named_parameters())
+        current = [params[name].detach().float() for name in self.shadow]
+        torch._foreach_lerp_(list(self.shadow.values()), current, 1.0 - self.decay_at(step))
 
     @contextmanager
     @torch.no_grad()

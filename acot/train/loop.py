@@ -145,7 +145,16 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
         loss_fn = torch.nn.parallel.DistributedDataParallel(loss_fn, device_ids=device_ids)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     o = cfg.optim
-    optimizer = torch.optim.AdamW(trainable, lr=o.lr, betas=o.betas, eps=o.eps, weight_decay=o.weight_decay)
+    # Fused AdamW: one kernel over all parameters instead of ~10 ops per tensor (a tenth of a small-preset CPU
+    # step otherwise); FSDP2's DTensor shards keep the default foreach implementation.
+    optimizer = torch.optim.AdamW(
+        trainable,
+        lr=o.lr,
+        betas=o.betas,
+        eps=o.eps,
+        weight_decay=o.weight_decay,
+        fused=job.parallel != "fsdp2" or None,
+    )
     scheduler = build_scheduler(optimizer, o, cfg.steps)
     ema = EMA(policy, cfg.ema_decay) if cfg.ema_decay is not None else None
     state = TrainState(policy, loss_fn, optimizer, scheduler, ema)
@@ -224,7 +233,8 @@ def build_data(job: TrainJob, env: Dist, layout: BatchLayout, start_step: int):
         seed=cfg.seed,
     )
     train_set = D.ChunkDataset(**common, augment=cfg.data.augment, state_dropout=cfg.data.state_dropout)
-    sampler = D.StepSampler(train_frames, layout, env.rank, cfg.seed, start_step, cfg.steps)
+    weights = D.task_weights(table.task_index[train_frames]) if cfg.data.task_sampling == "tasks" else None
+    sampler = D.StepSampler(train_frames, layout, env.rank, cfg.seed, start_step, cfg.steps, weights)
     loader = D.make_loader(
         train_set, sampler, D.Collate(job.model, cfg.seed, cfg.noise_draws), cfg.data.loader_workers
     )

@@ -3,7 +3,7 @@
 # acot/train/config.py (TrainConfig, RayConfig, TrackingConfig); this file overrides what the embedded CPU
 # default (`sim` benchmark, `small` preset, 2 CPU workers, <= 15 min on a 2-core machine) needs.
 train:
-  steps: 1600                # 1600 x 32 = 51k samples: ~13 min for 2 CPU workers at ~70 samples/s (small)
+  steps: 3000                # 3000 x 32 = 96k samples: ~12 min for 2 CPU workers at ~140 samples/s (small)
   global_batch_size: 32
   micro_batch_size: null     # most samples per forward pass; gradient accumulation makes up the rest
   seed: 0
@@ -25,6 +25,7 @@ train:
     frame_cache: null        # null: decode once into <output>/frame_cache when <= cache_max_gib
     cache_max_gib: 4.0
     state_dropout: 0.2       # state token masked on 20% of samples: else the policy copies the state, ignores the cameras
+    task_sampling: tasks     # an equal share per task (frames: uniform over frames, PickPlaceCan's 53% of `sim`)
   checkpoint:
     every: 400
     keep_last: 2

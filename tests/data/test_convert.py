@@ -122,3 +122,51 @@ def test_refuses_to_overwrite_and_small_images(tmp_path):
         convert(raw, tmp_path / "o2", DatasetSpec(name="l", image_size=(16, 16)), ConvertConfig(workers=1))
     with pytest.raises(ValueError, match="no .hdf5"):
         convert(tmp_path / "nothing", tmp_path / "o3", LIBERO, ConvertConfig(workers=1))
+
+
+def _small_object_frames(t: int, size: int = 64, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A 4x4 px red square drifting by sub-pixel steps over a textured table -> (frames [t, s, s, 3], centres)."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(90, 140, (size, size, 3)).astype(np.float64)
+    yy, xx = np.mgrid[:size, :size] + 0.5
+    centres = np.stack([30 + 0.15 * np.arange(t), 28 + 0.1 * np.arange(t)], 1)
+    frames = []
+    for cy, cx in centres:  # antialiased: each pixel covered by the fraction of it inside the square
+        cover = np.clip(2.5 - np.abs(yy - cy), 0, 1) * np.clip(2.5 - np.abs(xx - cx), 0, 1)
+        frames.append(base * (1 - cover[..., None]) + np.array([185, 60, 72]) * cover[..., None])
+    return np.stack(frames).round().astype(np.uint8), centres
+
+
+def _red_centroid(image: np.ndarray) -> np.ndarray:
+    w = np.clip(image[..., 0].astype(float) - (image[..., 1].astype(float) + image[..., 2]) / 2 - 40, 0, None)
+    yy, xx = np.mgrid[: image.shape[0], : image.shape[1]]
+    return np.array([(yy * w).sum(), (xx * w).sum()]) / w.sum()
+
+
+def test_sim_video_settings_keep_a_small_object_where_it_is(tmp_path):
+    """64 px cameras: the codec settings the project ships for `sim` must not move a 4x4 px object.
+
+    LeRobot's default (AV1 4:2:0, crf 30) moved the Lift cube's centroid by ~0.8 px on the real demos, a
+    seventh of its 6 px placement range; the policy then learns from where the codec drew the cube.
+    """
+    import yaml
+
+    shipped = yaml.safe_load((Path(__file__).parents[2] / "configs" / "config.yaml").read_text())["convert"]
+    frames, _ = _small_object_frames(24)
+    raw = write_libero_file(tmp_path / "a.hdf5", "lift the red cube", lengths=(24,), size=64)
+    with h5py.File(raw, "r+") as f:
+        f["data/demo_0/obs/agentview_rgb"][...] = frames
+    spec = DatasetSpec(name="x", image_size=(64, 64), features=FeatureMap(image_fix="none"))
+    errors = {}
+    for name, options in {"shipped": shipped, "lerobot default": {}}.items():
+        cfg = ConvertConfig(
+            repo_id="local/x", workers=1, **{k: v for k, v in options.items() if k != "workers"}
+        )
+        convert(raw, tmp_path / name, spec, cfg)
+        ds = _load(tmp_path / name, "local/x")
+        decoded = [
+            (ds[i]["observation.images.front"].permute(1, 2, 0).numpy() * 255).round() for i in range(24)
+        ]
+        errors[name] = max(np.abs(_red_centroid(d) - _red_centroid(f)).max() for d, f in zip(decoded, frames))
+    assert errors["shipped"] < 0.25, errors  # measured 0.14 px max here (AV1 default: 0.54)
+    assert errors["lerobot default"] > 2 * errors["shipped"], errors  # what the setting is for

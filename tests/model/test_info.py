@@ -46,6 +46,6 @@ def test_variants_and_freezing_change_the_report():
     assert unfrozen["components"]["llm"]["trainable"] < unfrozen["components"]["llm"]["params"]  # dead tail
 
 
-@pytest.mark.parametrize(("preset", "low", "high"), [(tiny, 1e6, 5e6), (small, 5e6, 15e6)])
+@pytest.mark.parametrize(("preset", "low", "high"), [(tiny, 1e6, 5e6), (small, 2e6, 15e6)])
 def test_preset_sizes(preset, low, high):
     assert low <= model_info(preset())["total_params"] <= high

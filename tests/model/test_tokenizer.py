@@ -9,11 +9,12 @@ import pytest
 import sentencepiece
 import torch
 
-from acot.model.config import TokenizerConfig
+from acot.model.config import WORD_VOCAB_SIZE, TokenizerConfig
 from acot.model.observation import Observation
 from acot.model.tokenizer import (
     ByteTokenizer,
     SentencePieceTokenizer,
+    WordHashTokenizer,
     build_tokenizer,
     discretize_state,
     format_prompt,
@@ -45,6 +46,41 @@ def test_byte_tokenizer_pads_and_truncates():
     with pytest.warns(UserWarning, match="truncated"):
         tokenize_prompts(tok, ["a long prompt"], max_len=3)
     assert tok.decode(tok.encode("pick the cube")) == "pick the cube"
+
+
+def test_word_tokenizer_one_token_per_word():
+    tok = build_tokenizer(TokenizerConfig(kind="words", vocab_size=WORD_VOCAB_SIZE))
+    assert isinstance(tok, WordHashTokenizer)
+    assert tok.pieces("Pick up the soda_can, then\nstop.") == [
+        "pick",
+        "up",
+        "the",
+        "soda",
+        "_",
+        "can",
+        ",",
+        "then",
+        "stop",
+        ".",
+    ]
+    # case and whitespace do not change ids; every id is inside the embedding, past pad/bos/eos
+    assert tok.encode("Lift  the RED cube") == tok.encode("lift the red cube")
+    ids = tok.encode("pick up the soda can and put it in its bin")
+    assert len(ids) == 11 and all(3 <= i < WORD_VOCAB_SIZE for i in ids)
+    assert len(set(ids)) == 11  # no two of these words share a bucket
+    # stable across processes and Python versions: crc32, not the salted built-in hash
+    assert tok.encode("cube") == [3 + 0x30FEB1B8 % 4096]
+    tokens, mask = tokenize_prompts(tok, ["lift the red cube"], max_len=8)
+    assert tokens[0, :5].tolist() == [tok.bos_id, *tok.encode("lift the red cube")] and int(mask.sum()) == 5
+
+
+def test_word_tokenizer_collisions_and_config_bounds():
+    tok = WordHashTokenizer(3 + 2)  # two buckets: two of three distinct words must share one
+    clash = tok.collisions(["red green blue", "red"])
+    assert clash == {4: ["green", "red"]}
+    assert WordHashTokenizer(WORD_VOCAB_SIZE).collisions(["lift the red cube", "stack the red cube"]) == {}
+    with pytest.raises(ValueError, match="too few hash buckets"):
+        TokenizerConfig(kind="words", vocab_size=100)
 
 
 @pytest.fixture(scope="module")

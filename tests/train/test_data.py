@@ -82,6 +82,24 @@ def test_sampler_resumes_mid_stream():
     assert resumed == full[5 * 2 :]
 
 
+def test_task_sampling_gives_each_task_an_equal_share_for_any_layout():
+    # task 0 owns 90 of 100 frames: uniform over frames it would fill 90% of the batches
+    frames, tasks = np.arange(100), np.r_[np.zeros(90, int), np.ones(10, int)]
+    weights = D.task_weights(tasks)
+    assert np.isclose(weights[tasks == 0].sum(), weights[tasks == 1].sum())
+
+    def drawn(world, start=0):
+        layout = BatchLayout.derive(20, world, None)
+        per_rank = [list(D.StepSampler(frames, layout, r, 0, start, 50, weights)) for r in range(world)]
+        return sorted((k, f) for rank in per_rank for batch in rank for f, k in batch)
+
+    one = drawn(1)
+    assert one == drawn(2)  # the same stream whatever the worker count
+    assert drawn(1, start=30) == one[30 * 20 :]  # and resumes mid-stream
+    share = np.mean([tasks[f] for _, f in one])
+    assert 0.45 < share < 0.55  # task 1: ~half of 1000 draws instead of 10%
+
+
 def test_episode_split_is_seeded_and_disjoint():
     eps = np.repeat(np.arange(20), 5)
     train, val = D.split_episodes(eps, 0.1, seed=0)
