@@ -58,7 +58,9 @@ class LearnedQueries(nn.Module):
         # Through a view: its backward hands the parameter a gradient in the parameter's own strides. Used
         # bare, the batch-broadcast einsum returns one strided (64, 1, 1) for a [L, 1, d] parameter, which
         # DDP's gradient bucket (64, 64, 1) flags as "Grad strides do not match bucket view strides".
-        return self.queries.view(self.queries.shape)
+        # Without autograd (inference) the parameter itself: a view made under no_grad of a parameter has
+        # requires_grad but no grad_fn, which module hooks (FlopCounterMode's tracker) cannot handle.
+        return self.queries.view(self.queries.shape) if torch.is_grad_enabled() else self.queries
 
 
 class MeanKeyQuery(nn.Module):

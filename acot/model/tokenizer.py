@@ -155,7 +155,8 @@ def tokenize_prompts(
         ids = [tokenizer.bos_id, *tokenizer.encode(format_prompt(task, None if bins is None else bins[i]))]
         if len(ids) > max_len:
             warnings.warn(
-                f"prompt of {len(ids)} tokens truncated to max_token_len={max_len}: {task[:60]!r}",
+                f"prompt of {len(ids)} tokens truncated to max_token_len={max_len}: {task[:60]!r} (raise "
+                "model.max_token_len, or use model.tokenizer.kind=words for shorter prompts)",
                 stacklevel=2,
             )
             ids = ids[:max_len]

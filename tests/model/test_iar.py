@@ -75,3 +75,17 @@ def test_ratio_sets_the_attention_width():
     assert ImplicitActionReasoner(cfg).extractor.q_proj.weight.shape[-1] == cfg.llm.head_dim // 4
     with pytest.raises(ValueError, match="divisible by iar.num_heads"):
         _cfg("downsample", kv_downsample_ratio=8, num_heads=8)  # 32 / 8 = 4 dims for 8 heads
+
+
+@pytest.mark.parametrize("extractor", ["downsample", "learnable_queries", "attention_pooling"])
+def test_flops_of_inference_can_be_counted(extractor):
+    # benchmarks/model_speed.py counts FLOPs with FlopCounterMode, whose module hooks reject a tensor that
+    # requires grad without a grad_fn, e.g. a view of the learned queries taken under no_grad.
+    from torch.utils.flop_counter import FlopCounterMode
+
+    iar = ImplicitActionReasoner(_cfg(extractor))
+    cache = _cache(_cfg(extractor))
+    mask = torch.ones(2, 7, dtype=torch.bool)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        iar(cache, mask)
+    assert counter.get_total_flops() > 0
