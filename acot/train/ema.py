@@ -31,6 +31,7 @@ class EMA:
     def update(self, model: nn.Module, step: int) -> None:
         params = dict(model.named_parameters())
         current = [params[name].detach().float() for name in self.shadow]
+        # One multi-tensor op (as torch.optim.swa_utils' EMA does) rather than a Python loop of lerps.
         torch._foreach_lerp_(list(self.shadow.values()), current, 1.0 - self.decay_at(step))
 
     @contextmanager

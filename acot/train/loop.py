@@ -153,7 +153,7 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
         betas=o.betas,
         eps=o.eps,
         weight_decay=o.weight_decay,
-        fused=job.parallel != "fsdp2" or None,
+        fused=None if job.parallel == "fsdp2" else True,
     )
     scheduler = build_scheduler(optimizer, o, cfg.steps)
     ema = EMA(policy, cfg.ema_decay) if cfg.ema_decay is not None else None
