@@ -26,7 +26,7 @@ convert:
   workers: 2
   # 64 px cameras need near-lossless video: LeRobot's default (libsvtav1, yuv420p, crf 30) moves the Lift
   # cube's centroid by ~0.8 px (its placement range is 6 px). H.264 4:4:4 at crf 0 keeps it to ~0.01 px for
-  # ~3x the bytes (1.7 KB per 64 px frame). For large real-robot videos: libsvtav1 / yuv420p / 30.
+  # 4.4x the bytes (1.7 KB per 64 px frame). For large real-robot videos: libsvtav1 / yuv420p / 30.
   video_codec: h264
   pix_fmt: yuv444p
   crf: 0

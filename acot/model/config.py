@@ -25,6 +25,7 @@ FROZEN_DTYPES = ("bfloat16", "float32")
 BYTE_VOCAB_SIZE = 3 + 256
 # ids 0..2 as above, then 4096 hash buckets of lower-cased words and punctuation (tokenizer.WordHashTokenizer).
 WORD_VOCAB_SIZE = 3 + 4096
+_MIN_WORD_VOCAB_SIZE = 3 + 256  # fewer buckets and distinct words of one instruction set start to collide
 
 
 def _check_choice(name: str, value: str, options: Sequence[str]) -> None:
@@ -136,10 +137,10 @@ class TokenizerConfig:
                 f"tokenizer.vocab_size={self.vocab_size} is too small for the byte tokenizer; "
                 f"set it to at least {BYTE_VOCAB_SIZE}."
             )
-        if self.kind == "words" and self.vocab_size < 3 + 256:
+        if self.kind == "words" and self.vocab_size < _MIN_WORD_VOCAB_SIZE:
             raise ValueError(
                 f"tokenizer.vocab_size={self.vocab_size} leaves too few hash buckets for the word tokenizer "
-                f"(distinct words would collide); use at least {3 + 256}, e.g. {WORD_VOCAB_SIZE}."
+                f"(distinct words would collide); use at least {_MIN_WORD_VOCAB_SIZE}, e.g. {WORD_VOCAB_SIZE}."
             )
 
 
@@ -171,8 +172,9 @@ class AGPConfig:
     num_heads: int = 4
     # Add the action tokens back after the fusion (tokens + fusion(...)). The official fusion has no such
     # path: its freshly initialised projections and the self-attention over the H action tokens (uniform at
-    # init) hand the expert a near-constant, ~100x shrunk input, so an expert trained from scratch first has
-    # to relearn which noisy action is which. Off for the official shape; on for `small`.
+    # init) hand the expert a near-constant input ~3,600x smaller (at the small width), so an expert trained
+    # from scratch first has to relearn which noisy action is which. Off by default: on `sim` it lowered
+    # the held-out action loss but not closed-loop success (README, "Samples per CPU-minute").
     skip: bool = False
 
     def __post_init__(self) -> None:

@@ -141,9 +141,8 @@ class SigLIP(nn.Module):
         num_patches = (image_size // cfg.patch_size) ** 2
         self.patch_embedding = build_stem(cfg)  # [b, 3, S, S] -> [b, width, S / patch, S / patch]
         self.position_embedding = nn.Embedding(num_patches, cfg.width)
-        self.keypoints = (
-            KeypointTokens(cfg) if cfg.keypoints else None
-        )  # [b, K, width]; None: SigLIP's layout
+        # [b, K, width] extra tokens per camera; None: SigLIP's layout
+        self.keypoints = KeypointTokens(cfg) if cfg.keypoints else None
         self.layers = nn.ModuleList(SigLIPLayer(cfg) for _ in range(cfg.depth))
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=_LN_EPS)
 

@@ -32,7 +32,7 @@ def _spread(tokens: torch.Tensor) -> float:
 
 def test_skip_keeps_each_noisy_action_token_distinct_at_initialisation():
     # Why `small` turns the skip on: the official fusion ends in self-attention over the action tokens,
-    # uniform at init, so every token leaves it (almost) equal and ~100x smaller; the expert is first
+    # uniform at init, so every token leaves it (almost) equal and thousands of times smaller; the expert is first
     # handed no information about which noisy action is which.
     torch.manual_seed(0)
     cfg = tiny_config("ear_iar")

@@ -194,9 +194,8 @@ def test_keypoint_tokens_follow_the_object_and_extend_each_cameras_tokens():
     with torch.no_grad():  # a feature map that is the image's brightness: keypoint = brightest spot
         for conv in (keypoints.features[0], keypoints.features[3], keypoints.features[6]):
             conv.weight.zero_(), conv.bias.zero_()
-        keypoints.features[0].weight[:, :, 1, 1] = (
-            1.0  # every channel: sum of the 3 colours at the centre tap
-        )
+        # every channel: the sum of the 3 colours at the centre tap
+        keypoints.features[0].weight[:, :, 1, 1] = 1.0
         keypoints.features[3].weight[:, :, 1, 1] = torch.eye(32)
         keypoints.features[6].weight[:, :, 0, 0] = 1.0 / 32
         keypoints.log_temperature.fill_(3.0)
