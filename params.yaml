@@ -4,6 +4,7 @@ benchmark: sim
 collect:
   episodes_per_task: 50
   seed: 0
+  grasp_yaw: keep
   workers: 2
 convert:
   workers: 2

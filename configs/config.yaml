@@ -21,6 +21,7 @@ collect:
   seed: 0
   workers: 2
   noise_scale: 0.1      # DART: std of the noise added to the executed (not the recorded) action
+  grasp_yaw: keep       # keep the gripper's yaw for a grasp, or align it with the cube (acot/sim/experts.py)
 
 convert:
   workers: 2

@@ -89,6 +89,9 @@ class VisionConfig:
     # convolutions down to the same token grid (Xiao et al. 2021, "Early convolutions help transformers see
     # better"), for towers trained from scratch on little data, where a patch stem learns slowly.
     stem: str = "patch"
+    # Channels of the conv stem's first layer, doubled per layer up to `width`. Its first two layers run at
+    # 32x32 and 16x16 for 64 px images, so they set most of its cost (16: ~2.5x cheaper than 32 on CPU).
+    stem_channels: int = 32
     # Spatial-softmax keypoint tokens appended to each camera's grid (0: none, as in SigLIP): a small
     # full-resolution conv net's heatmaps reduced to expected image coordinates (Levine et al. 2016), so a
     # tower trained from scratch gets object positions at sub-patch precision from the first steps.
@@ -112,6 +115,7 @@ class VisionConfig:
             depth=self.depth,
             mlp_dim=self.mlp_dim,
             num_heads=self.num_heads,
+            stem_channels=self.stem_channels,
         )
         if self.width % self.num_heads:
             raise ValueError(

@@ -65,18 +65,18 @@ class SigLIPLayer(nn.Module):
 
 class ConvStem(nn.Module):
     """[b, 3, S, S] -> [b, width, S / patch, S / patch]: log2(patch) 3x3 stride-2 convolutions (GroupNorm,
-    GELU; channels 32, 64, ... up to width), then a 1x1 convolution to the width. The same token grid as the
+    GELU; channels stem_channels, 2 * stem_channels, ... up to width), then a 1x1 convolution to the width. The same token grid as the
     patch stem, but each token's features are built from local, translation-equivariant filters."""
 
     def __init__(self, cfg: VisionConfig):
         super().__init__()
         depth = int(math.log2(cfg.patch_size))
-        channels = [3, *(min(cfg.width, 32 * 2**i) for i in range(depth))]
+        channels = [3, *(min(cfg.width, cfg.stem_channels * 2**i) for i in range(depth))]
         layers: list[nn.Module] = []
         for c_in, c_out in zip(channels[:-1], channels[1:]):
             layers += [
                 nn.Conv2d(c_in, c_out, 3, stride=2, padding=1),
-                nn.GroupNorm(min(8, c_out), c_out),
+                nn.GroupNorm(math.gcd(8, c_out), c_out),  # any channel count divides
                 nn.GELU(),
             ]
         layers.append(nn.Conv2d(channels[-1], cfg.width, 1))

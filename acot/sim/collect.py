@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from acot.data.raw_hdf5 import DemoWriter
 from acot.sim.env import SimEnv, env_args
-from acot.sim.experts import make_expert
+from acot.sim.experts import GRASP_YAWS, make_expert
 from acot.sim.render import RenderProfile
 from acot.sim.tasks import get_task
 
@@ -51,6 +51,8 @@ class CollectConfig:
         episodes_per_task: episodes attempted per task (failed ones are dropped, not retried).
         seed: base seed; every episode's seeds derive from it.
         noise_scale: std of the DART noise on the executed arm action, in action units.
+        grasp_yaw: how the experts turn the gripper before a grasp (acot.sim.experts.GRASP_YAWS): `keep`
+            its yaw, or `align` the fingers with a cube's faces.
         workers: Ray actors (one env and one CPU each).
         render: camera size and renderer settings, as evaluation will use them.
     """
@@ -59,6 +61,7 @@ class CollectConfig:
     episodes_per_task: int = 50
     seed: int = 0
     noise_scale: float = 0.1
+    grasp_yaw: str = "keep"
     workers: int = 2
     render: RenderProfile = field(default_factory=RenderProfile)
 
@@ -82,6 +85,10 @@ class CollectConfig:
             )
         if self.seed < 0:
             raise ValueError(f"CollectConfig.seed={self.seed}: must be >= 0")
+        if self.grasp_yaw not in GRASP_YAWS:
+            raise ValueError(
+                f"CollectConfig.grasp_yaw={self.grasp_yaw!r}: choose one of {sorted(GRASP_YAWS)}"
+            )
         if isinstance(self.render, Mapping):
             object.__setattr__(self, "render", RenderProfile(**self.render))
 
@@ -97,6 +104,7 @@ class EpisodeJob:
     seed: int  # SimEnv.reset seed
     noise_seed: int
     noise_scale: float
+    grasp_yaw: str = "keep"
 
 
 @dataclass
@@ -119,13 +127,13 @@ def episode_jobs(cfg: CollectConfig) -> list[EpisodeJob]:
             seed, noise_seed = np.random.SeedSequence(
                 [cfg.seed, zlib.crc32(task.encode()), episode]
             ).generate_state(2)
-            jobs.append(EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale))
+            jobs.append(EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw))
     return jobs
 
 
 def run_episode(env: SimEnv, job: EpisodeJob) -> EpisodeResult:
     """Runs the task's expert for one episode; records the clean actions, executes noisy ones."""
-    expert = make_expert(job.task)
+    expert = make_expert(job.task, job.grasp_yaw)
     rng = np.random.default_rng(job.noise_seed)
     obs = env.reset(job.seed)
     expert.reset(env)

@@ -84,6 +84,22 @@ def square_grasp_yaw(gripper_quat: np.ndarray, object_quat: np.ndarray) -> float
     return current + delta
 
 
+def keep_yaw(gripper_quat: np.ndarray, object_quat: np.ndarray) -> float:
+    """Grasp with the gripper turned as it is: fingers close on a square object at whatever angle it lies."""
+    return yaw_of(gripper_quat)
+
+
+# How a pick turns the gripper about the vertical before it closes (`CollectConfig.grasp_yaw`). `keep` is the
+# default: a 64 px policy trained on 50 demos does not learn to see a cube's rotation (a supervised probe of
+# the two cameras predicts the needed turn no better than zero; the `align` policy's first yaw command
+# correlated -0.08 with the expert's), so `align` demos teach a turn it cannot copy and then a grasp from a
+# pose it never reaches. Lift and Stack succeed either way (50/50 Lift seeds with `keep`).
+GRASP_YAWS: dict[str, Callable[[np.ndarray, np.ndarray], float]] = {
+    "keep": keep_yaw,
+    "align": square_grasp_yaw,
+}
+
+
 def near(key: str, goal: Callable[[State], np.ndarray], tol: float, timeout: int):
     """A `done` condition: `key` within `tol` metres of the goal, or `timeout` steps spent."""
     return lambda s, steps: bool(np.linalg.norm(goal(s) - s[key]) < tol) or steps >= timeout
@@ -104,6 +120,11 @@ class ScriptedExpert(abc.ABC):
     #: proportional gains: commanded delta = gain * error (1.0 would aim at the goal in one step)
     pos_gain: float = 0.8
     rot_gain: float = 0.8
+
+    def __init__(self, grasp_yaw: str = "keep"):
+        if grasp_yaw not in GRASP_YAWS:
+            raise ValueError(f"grasp_yaw={grasp_yaw!r}: choose one of {sorted(GRASP_YAWS)}")
+        self.grasp_yaw = GRASP_YAWS[grasp_yaw]
 
     def reset(self, env: SimEnv) -> None:
         self._start(env, env.privileged_state())
@@ -169,7 +190,7 @@ class LiftExpert(ScriptedExpert):
         ]
 
     def orientation(self, state: State) -> Rotation:
-        return top_down(square_grasp_yaw(state["robot0_eef_quat"], state["cube_quat"]))
+        return top_down(self.grasp_yaw(state["robot0_eef_quat"], state["cube_quat"]))
 
 
 class StackExpert(ScriptedExpert):
@@ -185,7 +206,7 @@ class StackExpert(ScriptedExpert):
         ]
 
     def orientation(self, state: State) -> Rotation:
-        return top_down(square_grasp_yaw(state["robot0_eef_quat"], state["cubeA_quat"]))
+        return top_down(self.grasp_yaw(state["robot0_eef_quat"], state["cubeA_quat"]))
 
 
 class PickPlaceCanExpert(ScriptedExpert):
@@ -219,7 +240,7 @@ EXPERTS: dict[str, type[ScriptedExpert]] = {
 }
 
 
-def make_expert(task: str) -> ScriptedExpert:
+def make_expert(task: str, grasp_yaw: str = "keep") -> ScriptedExpert:
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for task {task!r}; experts exist for {sorted(EXPERTS)}")
-    return EXPERTS[task]()
+    return EXPERTS[task](grasp_yaw)

@@ -118,3 +118,5 @@ def test_vision_stem_choices_are_validated():
     assert VisionConfig(stem="conv", patch_size=16).stem == "conv"
     with pytest.raises(ValueError, match="vision.keypoints=-1"):
         VisionConfig(keypoints=-1)
+    with pytest.raises(ValueError, match="stem_channels must be a positive integer"):
+        VisionConfig(stem="conv", patch_size=16, stem_channels=0)

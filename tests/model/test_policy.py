@@ -160,6 +160,19 @@ def test_conv_stem_keeps_the_token_grid_and_learns_from_pixels():
     assert first.shape == (32, 3, 3, 3) and first.grad.abs().sum() > 0
 
 
+@pytest.mark.parametrize("channels", [16, 12])
+def test_conv_stem_channels_double_per_layer_up_to_the_width(channels):
+    """`stem_channels` sets the first layer (the costly one at full resolution); 12 channels is not a multiple
+    of the 8 GroupNorm groups and must still build."""
+    base = tiny_config("baseline")  # 32 px images, 8 px patches: three stride-2 layers, width 64
+    vision = dataclasses.replace(base.vision, stem="conv", stem_channels=channels)
+    policy = ACoTPolicy(dataclasses.replace(base, vision=vision))
+    convs = [m for m in policy.vlm.vision.patch_embedding.layers if isinstance(m, torch.nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [channels, 2 * channels, min(64, 4 * channels), 64]
+    obs = make_observation(policy.cfg, batch=2)
+    assert policy.vlm(obs).tokens.shape[1] == ACoTPolicy(base).vlm(obs).tokens.shape[1]
+
+
 def test_spatial_soft_argmax_matches_a_loop_reference():
     torch.manual_seed(0)
     heat = torch.randn(2, 3, 5, 7)

@@ -19,6 +19,7 @@ from acot.sim.render import RenderProfile
         ({"workers": 0}, "workers"),
         ({"noise_scale": -0.1}, "noise_scale"),
         ({"seed": -1}, "seed"),
+        ({"grasp_yaw": "turn"}, "grasp_yaw='turn': choose one of"),
     ],
 )
 def test_config_validation(kwargs, match):

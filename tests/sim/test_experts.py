@@ -29,10 +29,12 @@ def test_square_grasp_yaw_turns_at_most_45_degrees(object_yaw):
 def test_unknown_task_has_no_expert():
     with pytest.raises(ValueError, match="no scripted expert"):
         make_expert("open_door")
+    with pytest.raises(ValueError, match="grasp_yaw='aligned': choose one of"):
+        make_expert("lift", grasp_yaw="aligned")
 
 
-def run(env, seed, noise):
-    expert = make_expert(env.task.name)
+def run(env, seed, noise, grasp_yaw="keep"):
+    expert = make_expert(env.task.name, grasp_yaw)
     obs = env.reset(seed)
     # Object poses relative to the gripper are filled in from the very first frame.
     assert np.count_nonzero(obs["object"]) > len(obs["object"]) // 2
@@ -47,12 +49,30 @@ def run(env, seed, noise):
     return info, np.asarray(actions)
 
 
-@pytest.mark.parametrize("task", ["lift", "stack", "pick_place_can"])
-def test_expert_solves_task_under_noise(task, profile32):
+@pytest.mark.parametrize(
+    "task, grasp_yaw", [("lift", "keep"), ("lift", "align"), ("stack", "keep"), ("pick_place_can", "keep")]
+)
+def test_expert_solves_task_under_noise(task, grasp_yaw, profile32):
     with SimEnv(task, profile32, cameras=()) as env:
         for seed in range(2):
-            info, actions = run(env, seed, noise=0.1)
+            info, actions = run(env, seed, noise=0.1, grasp_yaw=grasp_yaw)
             assert info["success"], f"{task} seed {seed} failed after {info['step']} steps"
             assert info["step"] < env.max_steps
             assert np.all(np.abs(actions) <= 1.0)
             assert set(np.unique(actions[:, 6])) <= {-1.0, 1.0}
+
+
+def test_keep_grasps_at_the_starting_yaw_and_align_turns_to_the_cube(profile32):
+    """Without noise, `keep` commands no yaw turn at all; `align` turns until the fingers face the cube."""
+    turned = []
+    with SimEnv("lift", profile32, cameras=()) as env:
+        for seed in range(3):
+            _, kept = run(env, seed, noise=0.0, grasp_yaw="keep")
+            np.testing.assert_allclose(kept[:, 5], 0.0, atol=0.05)
+            _, aligned = run(env, seed, noise=0.0, grasp_yaw="align")
+            state = env.privileged_state()
+            # Aligned: the gripper's yaw is a multiple of 90 degrees from the cube's when it lifts.
+            turns = (yaw_of(state["cube_quat"]) - yaw_of(state["robot0_eef_quat"])) / (np.pi / 2)
+            assert turns == pytest.approx(round(turns), abs=0.05)
+            turned.append(np.abs(aligned[:, 5]).max())
+    assert max(turned) > 0.2  # the cubes lie at random yaws: some needed a turn
