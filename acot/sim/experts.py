@@ -11,8 +11,9 @@ A grasp that slips, or a plan that runs out without success, makes the expert pl
 from the scene as it is.
 
 Measured with DART noise 0.1 (2026-12, 50 seeds per task, no cameras; 30 more per task with
-64x64 cameras through `collect`): 100% success on every task; mean episode lengths
-~40 (lift), ~77 (stack), ~134 (pick_place_can) steps at 20 Hz.
+64x64 cameras through `collect`): 100% success on every task with `grasp_yaw="align"`; mean episode
+lengths ~40 (lift), ~77 (stack), ~134 (pick_place_can) steps at 20 Hz. With the default "keep": lift
+50/50, stack 49/50, pick_place_can 50/50 in the default collection.
 
     expert = make_expert("stack")
     obs = env.reset(seed)
@@ -90,10 +91,10 @@ def keep_yaw(gripper_quat: np.ndarray, object_quat: np.ndarray) -> float:
 
 
 # How a pick turns the gripper about the vertical before it closes (`CollectConfig.grasp_yaw`). `keep` is the
-# default: a 64 px policy trained on 50 demos does not learn to see a cube's rotation (a supervised probe of
-# the two cameras predicts the needed turn no better than zero; the `align` policy's first yaw command
-# correlated -0.08 with the expert's), so `align` demos teach a turn it cannot copy and then a grasp from a
-# pose it never reaches. Lift and Stack succeed either way (50/50 Lift seeds with `keep`).
+# default: a 64 px policy trained on 50 demos does not learn to see a cube's rotation (benchmarks/
+# vision_probe.py: the patch tower's turn estimate is barely better than "no turn"; the `align` policy's first
+# yaw command correlated -0.08 with the expert's), so `align` demos teach a turn it cannot copy and then a
+# grasp from a pose it never reaches. Lift needs no turn (50/50 seeds with `keep`), Stack rarely (49/50).
 GRASP_YAWS: dict[str, Callable[[np.ndarray, np.ndarray], float]] = {
     "keep": keep_yaw,
     "align": square_grasp_yaw,
