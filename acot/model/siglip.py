@@ -65,8 +65,9 @@ class SigLIPLayer(nn.Module):
 
 class ConvStem(nn.Module):
     """[b, 3, S, S] -> [b, width, S / patch, S / patch]: log2(patch) 3x3 stride-2 convolutions (GroupNorm,
-    GELU; channels stem_channels, 2 * stem_channels, ... up to width), then a 1x1 convolution to the width. The same token grid as the
-    patch stem, but each token's features are built from local, translation-equivariant filters."""
+    GELU; channels stem_channels, 2 * stem_channels, ... up to width), then a 1x1 convolution to the width.
+    The same token grid as the patch stem, but each token's features are built from local,
+    translation-equivariant filters."""
 
     def __init__(self, cfg: VisionConfig):
         super().__init__()
