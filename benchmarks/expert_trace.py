@@ -1,0 +1,136 @@
+"""Where does a sim policy go wrong? Closed-loop episodes with the scripted expert's answer at every state.
+
+    .venv/bin/python benchmarks/expert_trace.py --policy runs/sim/policy --task lift --episodes 20
+
+Runs the policy closed loop, exactly as `acot rollout` does (one chunk per `--replan` steps, same
+preprocessing through PolicyRunner), and at every visited state also asks the task's scripted expert what it
+would do (the expert is queried, never executed: DAgger's labelling without the aggregation). Per episode it
+reports success, length, the gripper-to-object offset (cm) when the policy first commands the gripper closed,
+the per-phase mean |policy - expert| of the position commands, and over all episodes the correlation of the
+policy's first yaw command with the expert's. With `--output` the summary and the per-step traces are
+written as JSON.
+
+The 2026-12-15 reading on Lift (a 24/30 policy): every first close within 1.5 cm of the cube, failures
+included; first-yaw correlation -0.08 with the `align` expert, which turned to the cube's faces.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from acot.eval.envs.base import EpisodeSpec  # noqa: E402
+from acot.eval.policy_runner import PolicyRunner  # noqa: E402
+from acot.eval.rollout import chunk_seed  # noqa: E402
+from acot.eval.suites import build_suite  # noqa: E402
+from acot.sim.experts import GRASP_YAWS, make_expert  # noqa: E402
+from pipelines.cli import compose  # noqa: E402
+from pipelines.common import dataset_spec, plain  # noqa: E402
+from pipelines.serve import policy_settings  # noqa: E402
+
+OBJECT_POS = {"lift": "cube_pos", "stack": "cubeA_pos", "pick_place_can": "Can_pos"}
+YAW, GRIPPER = 5, 6  # action dims: [dx, dy, dz, droll, dpitch, dyaw, gripper]
+
+
+def trace_episode(env, runner: PolicyRunner, expert, seed: int, replan: int, max_steps: int) -> list[dict]:
+    obs = env.reset(EpisodeSpec(task=env.sim_env.task.name, index=0, seed=seed))
+    expert.reset(env.sim_env)
+    steps: list[dict] = []
+    done, chunk = False, 0
+    while not done and len(steps) < max_steps:
+        out = runner.infer({**obs, "prompt": env.instruction}, seed=chunk_seed(seed, chunk))
+        chunk += 1
+        for action in np.asarray(out["actions"])[:replan]:
+            state = env.sim_env.privileged_state()
+            label = expert.act(env.sim_env)  # advances the expert's phase machine on the visited state
+            steps.append(
+                {
+                    "phase": expert.phase,
+                    "eef": state["robot0_eef_pos"].tolist(),
+                    "object": state[OBJECT_POS[env.sim_env.task.name]].tolist(),
+                    "policy": action.tolist(),
+                    "expert": label.tolist(),
+                }
+            )
+            obs, _, done, _ = env.step(action)
+            if done or len(steps) >= max_steps:
+                break
+    return steps
+
+
+def summarize(steps: list[dict], success: bool) -> dict:
+    policy = np.array([s["policy"] for s in steps])  # [T, 7]
+    expert = np.array([s["expert"] for s in steps])
+    offset = np.array([s["eef"] for s in steps]) - np.array([s["object"] for s in steps])  # [T, 3] m
+    closes = np.flatnonzero(policy[:, GRIPPER] > 0)
+    phases = [s["phase"] for s in steps]
+    per_phase = {
+        p: round(float(np.abs(policy[m, :3] - expert[m, :3]).mean()), 3)
+        for p in dict.fromkeys(phases)
+        for m in [np.array([q == p for q in phases])]
+    }
+    return {
+        "success": success,
+        "length": len(steps),
+        "first_close_step": int(closes[0]) if len(closes) else None,
+        "first_close_offset_cm": (offset[closes[0]] * 100).round(2).tolist() if len(closes) else None,
+        "position_error_by_phase": per_phase,
+        "first_yaw": [float(policy[0, YAW]), float(expert[0, YAW])],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policy", type=Path, required=True, help="a policy directory (<run>/policy)")
+    parser.add_argument("--benchmark", default="sim", help="the benchmark the policy was trained on")
+    parser.add_argument("--task", default="lift", choices=sorted(OBJECT_POS))
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--replan", type=int, default=5)
+    parser.add_argument("--max-steps", type=int, default=None, help="default: the task's budget")
+    parser.add_argument("--grasp-yaw", default="keep", choices=sorted(GRASP_YAWS), help="the demos' expert")
+    parser.add_argument("--seed", type=int, default=100_000, help="episode i resets with seed + i")
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    if not (args.policy / "config.json").is_file():
+        raise SystemExit(f"--policy {args.policy}: not a policy directory (no config.json); use <run>/policy")
+
+    cfg = compose([f"benchmark={args.benchmark}", f"policy={args.policy}"])
+    spec = dataset_spec(cfg)
+    env_cfg = plain(cfg.rollout)["env"]
+    if env_cfg.get("kind") != "sim":
+        raise SystemExit(f"--benchmark {args.benchmark}: the expert trace needs the sim suite")
+    inference, safety = policy_settings(cfg)
+    runner = PolicyRunner.from_dir(str(args.policy), spec, inference, safety)
+    env = build_suite(env_cfg, spec).make_env(args.task)
+    max_steps = args.max_steps or env.max_steps
+    episodes = []
+    for i in range(args.episodes):
+        expert = make_expert(args.task, args.grasp_yaw)
+        steps = trace_episode(env, runner, expert, args.seed + i, args.replan, max_steps)
+        row = summarize(steps, bool(env.is_success()))
+        print(json.dumps({"episode": i, **row}), flush=True)
+        episodes.append({**row, "seed": args.seed + i, "steps": steps})
+    env.close()
+    first = np.array([e["first_yaw"] for e in episodes])
+    corr = float(np.corrcoef(first.T)[0, 1]) if len(first) > 2 and first.std(0).min() > 0 else None
+    summary = {
+        "task": args.task,
+        "episodes": len(episodes),
+        "successes": sum(e["success"] for e in episodes),
+        "first_yaw_correlation": corr,
+    }
+    print(json.dumps(summary))
+    if args.output is not None:
+        args.output.write_text(json.dumps({**summary, "traces": episodes}))
+
+
+if __name__ == "__main__":
+    main()
