@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/expert_trace.py --policy runs/sim/policy --task lift --episodes 20
 
-Runs the policy closed loop, exactly as `acot rollout` does (one chunk per `--replan` steps, same
-preprocessing through PolicyRunner), and at every visited state also asks the task's scripted expert what it
+Runs the policy closed loop through `acot rollout`'s own episode loop (`acot.eval.rollout.run_episode`: one
+chunk per `--replan` steps, the same per-chunk seeds, preprocessing through PolicyRunner), and at every visited state also asks the task's scripted expert what it
 would do (the expert is queried, never executed: DAgger's labelling without the aggregation). Per episode it
 reports success, length, the gripper-to-object offset (cm) when the policy first commands the gripper closed,
 the per-phase mean |policy - expert| of the position commands, and over all episodes the correlation of the
@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -27,11 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from acot.eval.controllers import PolicyController  # noqa: E402
 from acot.eval.envs.base import EpisodeSpec  # noqa: E402
 from acot.eval.policy_runner import PolicyRunner  # noqa: E402
-from acot.eval.rollout import chunk_seed  # noqa: E402
+from acot.eval.rollout import run_episode  # noqa: E402
 from acot.eval.suites import build_suite  # noqa: E402
-from acot.sim.experts import GRASP_YAWS, make_expert  # noqa: E402
+from acot.sim.experts import GRASP_YAWS, ScriptedExpert, make_expert  # noqa: E402
 from pipelines.cli import compose  # noqa: E402
 from pipelines.common import dataset_spec, plain  # noqa: E402
 from pipelines.serve import policy_settings  # noqa: E402
@@ -40,30 +42,41 @@ OBJECT_POS = {"lift": "cube_pos", "stack": "cubeA_pos", "pick_place_can": "Can_p
 YAW, GRIPPER = 5, 6  # action dims: [dx, dy, dz, droll, dpitch, dyaw, gripper]
 
 
-def trace_episode(env, runner: PolicyRunner, expert, seed: int, replan: int, max_steps: int) -> list[dict]:
-    obs = env.reset(EpisodeSpec(task=env.sim_env.task.name, index=0, seed=seed))
-    expert.reset(env.sim_env)
-    steps: list[dict] = []
-    done, chunk = False, 0
-    while not done and len(steps) < max_steps:
-        out = runner.infer({**obs, "prompt": env.instruction}, seed=chunk_seed(seed, chunk))
-        chunk += 1
-        for action in np.asarray(out["actions"])[:replan]:
-            state = env.sim_env.privileged_state()
-            label = expert.act(env.sim_env)  # advances the expert's phase machine on the visited state
-            steps.append(
-                {
-                    "phase": expert.phase,
-                    "eef": state["robot0_eef_pos"].tolist(),
-                    "object": state[OBJECT_POS[env.sim_env.task.name]].tolist(),
-                    "policy": action.tolist(),
-                    "expert": label.tolist(),
-                }
-            )
-            obs, _, done, _ = env.step(action)
-            if done or len(steps) >= max_steps:
-                break
-    return steps
+class LabelledEnv:
+    """A sim eval env that, before every step, records the state and what the scripted expert would command
+    there; `acot.eval.rollout.run_episode` drives it exactly as it drives the plain env."""
+
+    def __init__(self, env, expert_for: Callable[[], ScriptedExpert]):
+        self.env, self.expert_for = env, expert_for
+        self.steps: list[dict] = []
+        self.sim_env = env.sim_env
+        self._object = OBJECT_POS[env.sim_env.task.name]
+
+    instruction = property(lambda self: self.env.instruction)
+    max_steps = property(lambda self: self.env.max_steps)
+
+    def reset(self, episode: EpisodeSpec):
+        obs = self.env.reset(episode)
+        self.expert, self.steps = self.expert_for(), []
+        self.expert.reset(self.sim_env)
+        return obs
+
+    def step(self, action: np.ndarray):
+        state = self.sim_env.privileged_state()
+        label = self.expert.act(self.sim_env)  # advances the expert's phase machine on the visited state
+        self.steps.append(
+            {
+                "phase": self.expert.phase,
+                "eef": state["robot0_eef_pos"].tolist(),
+                "object": state[self._object].tolist(),
+                "policy": np.asarray(action).tolist(),
+                "expert": label.tolist(),
+            }
+        )
+        return self.env.step(action)
+
+    def is_success(self) -> bool:
+        return self.env.is_success()
 
 
 def summarize(steps: list[dict], success: bool) -> dict:
@@ -102,23 +115,28 @@ def main() -> None:
     if not (args.policy / "config.json").is_file():
         raise SystemExit(f"--policy {args.policy}: not a policy directory (no config.json); use <run>/policy")
 
-    cfg = compose([f"benchmark={args.benchmark}", f"policy={args.policy}"])
+    overrides = [f"benchmark={args.benchmark}", f"policy={args.policy}"]
+    if args.max_steps is not None:
+        overrides.append(f"+rollout.env.max_steps.{args.task}={args.max_steps}")
+    cfg = compose(overrides)
     spec = dataset_spec(cfg)
     env_cfg = plain(cfg.rollout)["env"]
     if env_cfg.get("kind") != "sim":
         raise SystemExit(f"--benchmark {args.benchmark}: the expert trace needs the sim suite")
     inference, safety = policy_settings(cfg)
     runner = PolicyRunner.from_dir(str(args.policy), spec, inference, safety)
-    env = build_suite(env_cfg, spec).make_env(args.task)
-    max_steps = args.max_steps or env.max_steps
+    controller = PolicyController(lambda obs, seed: runner.infer(obs, seed=seed))
+    env = LabelledEnv(
+        build_suite(env_cfg, spec).make_env(args.task), lambda: make_expert(args.task, args.grasp_yaw)
+    )
     episodes = []
     for i in range(args.episodes):
-        expert = make_expert(args.task, args.grasp_yaw)
-        steps = trace_episode(env, runner, expert, args.seed + i, args.replan, max_steps)
-        row = summarize(steps, bool(env.is_success()))
+        episode = EpisodeSpec(task=args.task, index=i, seed=args.seed + i)
+        result, _ = run_episode(env, controller, episode, args.replan)
+        row = summarize(env.steps, result.success)
         print(json.dumps({"episode": i, **row}), flush=True)
-        episodes.append({**row, "seed": args.seed + i, "steps": steps})
-    env.close()
+        episodes.append({**row, "seed": episode.seed, "steps": env.steps})
+    env.env.close()
     first = np.array([e["first_yaw"] for e in episodes])
     corr = float(np.corrcoef(first.T)[0, 1]) if len(first) > 2 and first.std(0).min() > 0 else None
     summary = {
