@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from acot.data.raw_hdf5 import DemoWriter
 from acot.sim.env import SimEnv, env_args
-from acot.sim.experts import GRASP_YAWS, make_expert
+from acot.sim.experts import grasp_yaw_strategy, make_expert
 from acot.sim.render import RenderProfile
 from acot.sim.tasks import get_task
 
@@ -85,10 +85,7 @@ class CollectConfig:
             )
         if self.seed < 0:
             raise ValueError(f"CollectConfig.seed={self.seed}: must be >= 0")
-        if self.grasp_yaw not in GRASP_YAWS:
-            raise ValueError(
-                f"CollectConfig.grasp_yaw={self.grasp_yaw!r}: choose one of {sorted(GRASP_YAWS)}"
-            )
+        grasp_yaw_strategy(self.grasp_yaw)  # raises on an unknown name, listing the known ones
         if isinstance(self.render, Mapping):
             object.__setattr__(self, "render", RenderProfile(**self.render))
 

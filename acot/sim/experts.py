@@ -101,6 +101,12 @@ GRASP_YAWS: dict[str, Callable[[np.ndarray, np.ndarray], float]] = {
 }
 
 
+def grasp_yaw_strategy(name: str) -> Callable[[np.ndarray, np.ndarray], float]:
+    if name not in GRASP_YAWS:
+        raise ValueError(f"grasp_yaw={name!r}: choose one of {sorted(GRASP_YAWS)}")
+    return GRASP_YAWS[name]
+
+
 def near(key: str, goal: Callable[[State], np.ndarray], tol: float, timeout: int):
     """A `done` condition: `key` within `tol` metres of the goal, or `timeout` steps spent."""
     return lambda s, steps: bool(np.linalg.norm(goal(s) - s[key]) < tol) or steps >= timeout
@@ -123,9 +129,7 @@ class ScriptedExpert(abc.ABC):
     rot_gain: float = 0.8
 
     def __init__(self, grasp_yaw: str = "keep"):
-        if grasp_yaw not in GRASP_YAWS:
-            raise ValueError(f"grasp_yaw={grasp_yaw!r}: choose one of {sorted(GRASP_YAWS)}")
-        self.grasp_yaw = GRASP_YAWS[grasp_yaw]
+        self.grasp_yaw = grasp_yaw_strategy(grasp_yaw)
 
     def reset(self, env: SimEnv) -> None:
         self._start(env, env.privileged_state())

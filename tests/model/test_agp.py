@@ -31,9 +31,9 @@ def _spread(tokens: torch.Tensor) -> float:
 
 
 def test_skip_keeps_each_noisy_action_token_distinct_at_initialisation():
-    # Why `small` turns the skip on: the official fusion ends in self-attention over the action tokens,
-    # uniform at init, so every token leaves it (almost) equal and thousands of times smaller; the expert is first
-    # handed no information about which noisy action is which.
+    # What the skip option (off by default) is for: the official fusion ends in self-attention over the
+    # action tokens, uniform at init, so every token leaves it (almost) equal and thousands of times smaller;
+    # the expert is first handed no information about which noisy action is which.
     torch.manual_seed(0)
     cfg = tiny_config("ear_iar")
     width, ear_width = cfg.action_expert.width, cfg.ear_expert.width
