@@ -65,6 +65,19 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     if clash:
         k, (ours, theirs) = next(iter(clash.items()))
         raise ValueError(f"model.{k}={ours} contradicts benchmark {spec.name} ({theirs}); drop the override")
+    aux = dict(node.get("aux") or {})
+    if aux.get("kind", "none") != "none":  # the auxiliary target's width is the dataset's, like the state's
+        if not spec.features.env_state_keys:
+            raise ValueError(
+                f"model.aux.kind={aux['kind']} needs observation.environment_state, which benchmark {spec.name} "
+                "does not declare (spec.features.env_state_keys); set model.aux.kind=none"
+            )
+        if aux.setdefault("dim", spec.features.env_state_dim) != spec.features.env_state_dim:
+            raise ValueError(
+                f"model.aux.dim={aux['dim']} contradicts benchmark {spec.name} "
+                f"(env_state_dim {spec.features.env_state_dim}); drop the override"
+            )
+        node["aux"] = aux
     state_mode = node.get("state_mode", "continuous" if spec.use_state else "none")
     image_keys = node.get("image_keys", list(spec.features.image_features))
     return model_config_from_dict({**node, **derived, "state_mode": state_mode, "image_keys": image_keys})

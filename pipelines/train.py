@@ -103,6 +103,7 @@ def main(cfg: DictConfig) -> None:
         "loss": result.get("loss"),
         "action_flow": result.get("action_flow"),
         "ear_flow": result.get("ear_flow"),
+        "aux": result.get("aux") if job.model.aux.kind != "none" else None,
         "samples_per_s": result.get("samples_per_s"),
         "resumes": result["resumes"],
         "train_seconds": result["train_seconds"],

@@ -74,3 +74,17 @@ def test_every_benchmark_has_an_evaluation_suite(benchmark, capsys):
         return
     suite = build_suite(plain(cfg.rollout.env), dataset_spec(cfg))
     assert suite.tasks()
+
+
+def test_auxiliary_target_width_comes_from_the_benchmark():
+    from pipelines.common import model_config
+
+    cfg = compose(["+model.aux.kind=env_state"])
+    model = model_config(cfg, dataset_spec(cfg), 9)
+    assert (model.aux.kind, model.aux.dim) == ("env_state", 6)  # sim: two object slots of 3
+    with pytest.raises(ValueError, match="contradicts benchmark sim"):
+        model_config(compose(["+model.aux.kind=env_state", "+model.aux.dim=4"]), dataset_spec(cfg), 9)
+    libero = compose(["benchmark=libero", "+model.aux.kind=env_state"])
+    with pytest.raises(ValueError, match="model.aux.kind=none"):
+        model_config(libero, dataset_spec(libero), None)
+    assert model_config(compose([]), dataset_spec(cfg), 9).aux.kind == "none"

@@ -6,7 +6,7 @@ under a temporary directory beside the output and renamed into place at the end,
 half-written dataset where later stages would find it.
 
 Per-benchmark differences live in the ``DatasetSpec`` (``acot.data.spec``): which raw keys are cameras, which
-are concatenated into ``observation.state``, image fixes (LIBERO stores images upside down), image size, fps.
+are concatenated into ``observation.state`` (and ``observation.environment_state``), image fixes (LIBERO stores images upside down), image size, fps.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from acot.data.images import fix_images
 from acot.data.raw_hdf5 import read_demo_file
-from acot.data.spec import ACTION, IMAGE_PREFIX, STATE, DatasetSpec
+from acot.data.spec import ACTION, ENV_STATE, IMAGE_PREFIX, STATE, DatasetSpec
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,8 @@ def lerobot_features(spec: DatasetSpec, state_dim: int | None) -> dict:
     }
     if state_dim:
         features[STATE] = {"dtype": "float32", "shape": (state_dim,), "names": None}
+    if spec.features.env_state_keys:
+        features[ENV_STATE] = {"dtype": "float32", "shape": (spec.features.env_state_dim,), "names": None}
     features[ACTION] = {"dtype": "float32", "shape": (spec.action_space.dim,), "names": None}
     return features
 
@@ -66,27 +68,37 @@ def episode_frames(
     obs: dict[str, np.ndarray], actions: np.ndarray, spec: DatasetSpec, where: str
 ) -> dict[str, np.ndarray]:
     """Map one raw episode to LeRobot feature arrays (all [T, ...]); ``where`` names it in errors."""
-    missing = [k for k in (*spec.features.cameras, *spec.features.state_keys) if k not in obs]
+    fm = spec.features
+    missing = [k for k in (*fm.cameras, *fm.state_keys, *fm.env_state_keys) if k not in obs]
     if missing:
         raise ValueError(
             f"{where}: raw obs key {missing[0]!r} is missing (have {sorted(obs)}); fix the benchmark's "
-            "spec.features mapping (cameras / state_keys) or the raw file"
+            "spec.features mapping (cameras / state_keys / env_state_keys) or the raw file"
         )
     if actions.ndim != 2 or actions.shape[1] != spec.action_space.dim:
         raise ValueError(
             f"{where}: actions have shape {actions.shape}, expected [T, {spec.action_space.dim}]"
         )
     out = {IMAGE_PREFIX + cam: fix_images(obs[raw], spec) for raw, cam in spec.features.cameras.items()}
-    if spec.features.state_keys:
-        out[STATE] = np.concatenate(
-            [np.asarray(obs[k], np.float32).reshape(len(actions), -1) for k in spec.features.state_keys],
-            axis=1,
-        )
+    if fm.state_keys:
+        out[STATE] = _concat(obs, fm.state_keys, len(actions))
+    if fm.env_state_keys:
+        env = _concat(obs, fm.env_state_keys, len(actions))
+        if env.shape[1] > fm.env_state_dim:
+            raise ValueError(
+                f"{where}: {list(fm.env_state_keys)} concatenate to {env.shape[1]} values, more than "
+                f"features.env_state_dim={fm.env_state_dim}; raise env_state_dim to at least {env.shape[1]}"
+            )
+        out[ENV_STATE] = np.pad(env, ((0, 0), (0, fm.env_state_dim - env.shape[1])))
     out[ACTION] = actions.astype(np.float32)
     lengths = {k: len(v) for k, v in out.items()}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"{where}: modalities have different lengths {lengths}")
     return out
+
+
+def _concat(obs: dict[str, np.ndarray], keys: tuple[str, ...], n: int) -> np.ndarray:
+    return np.concatenate([np.asarray(obs[k], np.float32).reshape(n, -1) for k in keys], axis=1)
 
 
 def _trim(frames: dict[str, np.ndarray], spec: DatasetSpec) -> tuple[dict[str, np.ndarray], int]:

@@ -33,7 +33,7 @@ from acot.data.lerobot_files import (
     video_frame_times,
     video_span,
 )
-from acot.data.spec import ACTION, STATE, DatasetSpec
+from acot.data.spec import ACTION, ENV_STATE, STATE, DatasetSpec
 
 Severity = Literal["error", "warning"]
 
@@ -173,6 +173,16 @@ def _check_features(info: dict, frames: pd.DataFrame, spec: DatasetSpec) -> Iter
         msg = f"missing, but the spec declares state (state_keys={list(spec.features.state_keys)})"
         fix = "re-convert with features.state_keys naming raw obs keys present in the demos"
         yield Finding("error", "features", msg, fix, feature=STATE)
+    env = features.get(ENV_STATE)
+    if spec.features.env_state_keys and (
+        env is None or tuple(env["shape"]) != (spec.features.env_state_dim,)
+    ):
+        # a warning: only model.aux trains on it; every policy can still be trained and evaluated
+        got = "missing" if env is None else f"shaped {tuple(env['shape'])}"
+        msg = f"{got}, but the spec declares env_state_keys={list(spec.features.env_state_keys)} "
+        msg += f"({spec.features.env_state_dim} wide); model.aux=env_state cannot train on this dataset"
+        fix = "re-convert with the spec's features.env_state_keys / env_state_dim"
+        yield Finding("warning", "features", msg, fix, feature=ENV_STATE)
     if ACTION not in frames:
         yield Finding(
             "error", "features", "missing", "re-convert; every frame needs an action", feature=ACTION

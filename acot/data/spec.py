@@ -17,6 +17,7 @@ from typing import Literal
 # LeRobot feature names used across the project.
 ACTION = "action"
 STATE = "observation.state"
+ENV_STATE = "observation.environment_state"  # privileged simulator state: a training target, never an input
 IMAGE_PREFIX = "observation.images."
 
 ActionKind = Literal["delta_eef", "absolute_eef", "absolute_joint"]
@@ -114,6 +115,9 @@ class FeatureMap:
 
     ``cameras`` maps raw obs keys to camera names (``front`` -> ``observation.images.front``); ``state_keys``
     are raw obs keys concatenated in order into ``observation.state`` (empty: the benchmark has no state).
+    ``env_state_keys`` are concatenated into ``observation.environment_state`` (LeRobot's name for the scene's
+    state), zero-padded to ``env_state_dim`` so tasks with different objects share one feature; the model only
+    ever trains on it (``model.aux``), so a dataset without it serves every policy.
     """
 
     cameras: dict[str, str] = field(
@@ -122,9 +126,17 @@ class FeatureMap:
     state_keys: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states")
     image_fix: ImageFix = "rotate180"
     task_attr: str | None = None  # data.attrs key holding the instruction; None: problem_info JSON
+    env_state_keys: tuple[str, ...] = ()
+    env_state_dim: int | None = None  # width after zero padding; needed with env_state_keys
 
     def __post_init__(self):
         _one_of("features.image_fix", self.image_fix, _IMAGE_FIXES)
+        object.__setattr__(self, "env_state_keys", tuple(self.env_state_keys))
+        if self.env_state_keys and (not isinstance(self.env_state_dim, int) or self.env_state_dim < 1):
+            raise ValueError(
+                f"features.env_state_keys={list(self.env_state_keys)} needs features.env_state_dim, the padded "
+                f"width of observation.environment_state (the widest task's concatenation), got {self.env_state_dim!r}"
+            )
         if not self.cameras:
             raise ValueError("features.cameras is empty: map at least one raw image key to a camera name")
         object.__setattr__(self, "cameras", dict(self.cameras))

@@ -11,8 +11,8 @@ independent of the dataset's size:
   bracket, so it terminates, and in practice one to three passes suffice. Quantiles follow numpy's
   default ('linear') definition, so they equal ``np.quantile`` on the full arrays.
 
-Statistics are computed for ``state`` (observation.state), ``actions`` (per-frame action) and
-``coarse_actions``: the values of the coarse chunks exactly as the model sees them (every frame t contributes
+Statistics are computed for ``state`` (observation.state), ``env_state`` (observation.environment_state, when
+the dataset has it), ``actions`` (per-frame action) and ``coarse_actions``: the values of the coarse chunks exactly as the model sees them (every frame t contributes
 a[t : t + (H_ref-1)*s + 1 : s] minus padded steps), so frames near episode ends weigh as they do in training.
 """
 
@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from acot.data.chunks import episode_chunks
 from acot.data.lerobot_files import data_files
-from acot.data.spec import ACTION, STATE, ChunkSpec
+from acot.data.spec import ACTION, ENV_STATE, STATE, ChunkSpec
 from acot.jsonio import write_json
 
 QUANTILES = (0.01, 0.99)
@@ -167,13 +167,18 @@ def compute_stats(
 
 
 def lerobot_episode_source(root: Path, chunk: ChunkSpec, *, state: bool = True) -> Source:
-    """Stream a LeRobot v3 dataset's tabular data episode by episode (only state/action columns are read)."""
+    """Stream a LeRobot v3 dataset's tabular data episode by episode (only state/action columns are read, and
+    observation.environment_state where the dataset has it)."""
     files = data_files(root)
     columns = ["episode_index", ACTION] + ([STATE] if state else [])
     schema = pq.read_schema(files[0])
     missing = [c for c in columns if c not in schema.names]
     if missing:
         raise ValueError(f"{files[0]} lacks column(s) {missing}; found {schema.names}")
+    if ENV_STATE in schema.names:
+        columns.append(ENV_STATE)
+    vectors = {STATE: "state", ENV_STATE: "env_state"}
+    vectors = {c: name for c, name in vectors.items() if c in columns}
 
     def episodes() -> Iterator[dict[str, np.ndarray]]:
         current, rows = None, []
@@ -182,23 +187,23 @@ def lerobot_episode_source(root: Path, chunk: ChunkSpec, *, state: bool = True) 
                 table = batch.to_pydict()
                 for i, ep in enumerate(table["episode_index"]):
                     if ep != current and rows:
-                        yield _episode_arrays(rows, chunk, state)
+                        yield _episode_arrays(rows, chunk, vectors)
                         rows = []
                     current = ep
-                    rows.append((table[ACTION][i], table[STATE][i] if state else None))
+                    rows.append({c: table[c][i] for c in (ACTION, *vectors)})
         if rows:
-            yield _episode_arrays(rows, chunk, state)
+            yield _episode_arrays(rows, chunk, vectors)
 
     return episodes
 
 
-def _episode_arrays(rows: list, chunk: ChunkSpec, state: bool) -> dict[str, np.ndarray]:
-    actions = np.asarray([r[0] for r in rows], dtype=np.float32)  # [T, a]
+def _episode_arrays(rows: list[dict], chunk: ChunkSpec, vectors: dict[str, str]) -> dict[str, np.ndarray]:
+    actions = np.asarray([r[ACTION] for r in rows], dtype=np.float32)  # [T, a]
     chunks = episode_chunks(actions, chunk)
     coarse = chunks["coarse_actions"][~chunks["coarse_is_pad"]]  # [n_valid, a]
     out = {"actions": actions, "coarse_actions": coarse}
-    if state:
-        out["state"] = np.asarray([r[1] for r in rows], dtype=np.float32)
+    for column, name in vectors.items():
+        out[name] = np.asarray([r[column] for r in rows], dtype=np.float32)
     return out
 
 

@@ -20,6 +20,7 @@ VISION_STEMS = ("patch", "conv")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
+AUX_KINDS = ("none", "env_state")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
@@ -211,6 +212,31 @@ class FlowConfig:
 
 
 @dataclass(frozen=True)
+class AuxConfig:
+    """A training-only auxiliary target (acot/model/aux.py): `env_state` regresses the dataset's
+    observation.environment_state (privileged simulator state, `dim` wide) from the prefix K/V."""
+
+    kind: str = "none"
+    dim: int = 0  # width of observation.environment_state (the benchmark's spec.features.env_state_dim)
+    weight: float = 1.0  # added to the loss as weight * MSE of the normalised state
+    num_queries: int = 4
+    hidden: int = 256
+
+    def __post_init__(self) -> None:
+        _check_choice("aux.kind", self.kind, AUX_KINDS)
+        _check_positive("AuxConfig", num_queries=self.num_queries, hidden=self.hidden)
+        if self.kind != "none" and (not isinstance(self.dim, int) or self.dim < 1):
+            raise ValueError(
+                f"aux.kind={self.kind!r} needs aux.dim, the width of observation.environment_state "
+                f"(got {self.dim!r}); set model.aux.dim to the benchmark's spec.features.env_state_dim."
+            )
+        if not self.weight > 0:
+            raise ValueError(
+                f"aux.weight must be > 0, got {self.weight!r}; use aux.kind=none to turn it off."
+            )
+
+
+@dataclass(frozen=True)
 class FreezeConfig:
     """What is not trained. The official default ("Frozen") freezes the LLM and its embedder."""
 
@@ -244,6 +270,7 @@ class ModelConfig:
     iar: IARConfig = field(default_factory=IARConfig)
     agp: AGPConfig = field(default_factory=AGPConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
+    aux: AuxConfig = field(default_factory=AuxConfig)
     freeze: FreezeConfig = field(default_factory=FreezeConfig)
 
     @property

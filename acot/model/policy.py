@@ -8,6 +8,7 @@ Legend (paper -> code):
     IAR, implicit action reasoner     self.iar
     Z_im, implicit guidance           guides["implicit"] = iar(cache)          [b, L, w_act]
     AGP, action-guided prediction     self.guidance (NoGuidance / SingleGuidance / DualGuidance)
+    (ours) auxiliary target           self.aux (None / EnvStateHead): training-only, env_state [b, e]
     action chunk a, horizon H         actions [b, H, a], cfg.action_horizon
     flow time t (t=1 noise)           t [b]; x_t = t * noise + (1 - t) * x, u = noise - x
 
@@ -26,6 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from acot.model.agp import build_guidance
+from acot.model.aux import aux_loss, build_aux
 from acot.model.config import ModelConfig
 from acot.model.ear import ExplicitActionReasoner
 from acot.model.flow import FlowHead, euler_sample, interpolate, sample_time
@@ -53,6 +55,7 @@ class ACoTPolicy(nn.Module):
         self.ear = ExplicitActionReasoner(cfg) if cfg.uses_ear else None
         self.iar = ImplicitActionReasoner(cfg) if cfg.uses_iar else None
         self.guidance = build_guidance(cfg)
+        self.aux = build_aux(cfg)
         self._init_weights()
         apply_freeze(self, cfg.freeze)
 
@@ -85,6 +88,8 @@ class ACoTPolicy(nn.Module):
             parts["projections"].append(self.ear)
         if self.iar is not None:
             parts["glue"].append(self.iar)
+        if self.aux is not None:
+            parts["aux"] = [self.aux]
         return parts
 
     # -----------------------------------------------------------------------------------------------------
@@ -132,15 +137,17 @@ class ACoTPolicy(nn.Module):
         noise: Tensor | None = None,  # [b * noise_draws, H, a]; drawn when None
         coarse_noise: Tensor | None = None,  # [b * noise_draws, H_ref, a]
         time: Tensor | None = None,  # [b * noise_draws]; Beta(1.5, 1) when None, shared by both flows
+        env_state: Tensor | None = None,  # [b, e] normalised; required with an auxiliary head
     ) -> dict[str, Tensor | None]:
-        """Flow-matching loss. Keys: `loss` (scalar), `action_flow`, `ear_flow` (None without EAR) and
-        `*_per_sample` [b] (averaged over noise draws and valid steps)."""
+        """Flow-matching loss. Keys: `loss` (scalar), `action_flow`, `ear_flow` (None without EAR), `aux`
+        (None without an auxiliary head) and `*_per_sample` [b] (averaged over noise draws and valid steps)."""
         cfg = self.cfg
-        self._check_targets(obs, actions, coarse_actions, noise_draws)
+        self._check_targets(obs, actions, coarse_actions, noise_draws, env_state)
         prefix, cache = self.encode_prefix(obs)
         guides: dict[str, Tensor] = {}
         if self.iar is not None:
             guides["implicit"] = self.iar(cache, prefix.mask)  # once per observation, before repeating
+        aux = aux_loss(self.aux(cache, prefix.mask), env_state) if self.aux is not None else (None, None)
 
         prefix_mask = prefix.mask
         if noise_draws > 1:  # k flow samples per observation share its prefix pass (rows observation-major)
@@ -175,6 +182,8 @@ class ACoTPolicy(nn.Module):
             "action_flow_per_sample": _per_observation(action_sum, action_count, noise_draws),
             "ear_flow": None,
             "ear_flow_per_sample": None,
+            "aux": aux[0],
+            "aux_per_sample": aux[1],
         }
         loss = out["action_flow"]
         if self.ear is not None:
@@ -184,11 +193,18 @@ class ACoTPolicy(nn.Module):
             out["ear_flow"] = ear_sum.sum() / ear_count.sum().clamp(min=1)
             out["ear_flow_per_sample"] = _per_observation(ear_sum, ear_count, noise_draws)
             loss = loss + out["ear_flow"]
+        if aux[0] is not None:
+            loss = loss + cfg.aux.weight * aux[0]
         out["loss"] = loss
         return out
 
     def _check_targets(
-        self, obs: Observation, actions: Tensor, coarse_actions: Tensor | None, noise_draws: int
+        self,
+        obs: Observation,
+        actions: Tensor,
+        coarse_actions: Tensor | None,
+        noise_draws: int,
+        env_state: Tensor | None,
     ) -> None:
         cfg, b = self.cfg, obs.batch_size
         if actions.shape != (b, cfg.action_horizon, cfg.action_dim):
@@ -202,6 +218,12 @@ class ACoTPolicy(nn.Module):
                 raise ValueError(f"variant {cfg.variant!r} needs coarse_actions {list(want)}, got {got}.")
         if noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {noise_draws}.")
+        if self.aux is not None and (env_state is None or env_state.shape != (b, cfg.aux.dim)):
+            got = None if env_state is None else list(env_state.shape)
+            raise ValueError(
+                f"model.aux.kind={cfg.aux.kind!r} needs env_state [b, aux.dim] = {[b, cfg.aux.dim]}, got {got}; "
+                "train on a dataset with observation.environment_state or set model.aux.kind=none."
+            )
 
     # -----------------------------------------------------------------------------------------------------
     # Inference

@@ -11,7 +11,8 @@ pi0.5 mapping (LeRobot `PI05Policy` safetensors layout, an optional leading `mod
     paligemma_with_expert.gemma_expert.model.{layers,norm}             -> decoder.experts.{action,ear}.*
     action_{in,out}_proj, time_mlp_{in,out}                            -> action_head.* and ear.head.*
 The pi0.5 action expert thus initialises both our experts, and its projections / time MLP also the EAR's
-coarse counterparts. New glue (IAR, AGP, continuous-state projection, keypoint tokens) keeps its N(0, 0.02) init.
+coarse counterparts. New glue (IAR, AGP, auxiliary head, continuous-state projection, keypoint tokens) keeps its
+N(0, 0.02) init.
 """
 
 from __future__ import annotations
@@ -140,7 +141,7 @@ PI05_ALIASES = {"action_time_mlp_in.": "time_mlp_in.", "action_time_mlp_out.": "
 _PALIGEMMA_LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
 PI05_IGNORED = (_PALIGEMMA_LM_HEAD, "paligemma_with_expert.gemma_expert.lm_head.weight")
 # our modules that pi0.5 does not have
-NEW_PREFIXES = ("iar.", "guidance.", "vlm.state_proj.", "vlm.vision.keypoints.")
+NEW_PREFIXES = ("iar.", "guidance.", "aux.", "vlm.state_proj.", "vlm.vision.keypoints.")
 
 
 @dataclass

@@ -14,6 +14,9 @@ Observation (numpy arrays, robosuite key names so files read like robomimic's):
     robot0_eef_pos [3], robot0_eef_quat [4] (xyzw), robot0_gripper_qpos [2], robot0_joint_pos [7]
     object [D_obj]   robosuite's "object-state" (object poses relative to the gripper), named
                      "object" as in robomimic's datasets
+    object_offsets [3 * MAX_OBJECTS]  position of each object the task moves minus the gripper's (world
+                     frame, m; TaskSpec.object_keys), zeros in unused slots so every task has one width:
+                     the privileged target of the `sim` auxiliary loss (model.aux)
 
 An episode ends (done) on success or after the task's max_steps; robosuite's own horizon
 is disabled so stepping past it never raises.
@@ -28,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from acot.sim.render import RenderProfile, apply_render_profile, configure_gl_backend
-from acot.sim.tasks import TaskSpec, get_task
+from acot.sim.tasks import MAX_OBJECTS, TaskSpec, get_task
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 ACTION_DIM = 7
@@ -148,6 +151,10 @@ class SimEnv:
     def _format(self, raw: dict[str, np.ndarray]) -> Obs:
         obs = {image_key(c): np.ascontiguousarray(raw[image_key(c)]) for c in self.cameras}
         obs.update({ours: np.array(raw[theirs]) for theirs, ours in LOW_DIM_KEYS.items()})
+        offsets = np.zeros((MAX_OBJECTS, 3))
+        for slot, key in enumerate(self.task.object_keys):
+            offsets[slot] = np.asarray(raw[key]) - raw["robot0_eef_pos"]
+        obs["object_offsets"] = offsets.reshape(-1)
         return obs
 
 

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+MAX_OBJECTS = 2  # slots of SimEnv's `object_offsets` (Stack moves one cube onto another)
+
 
 @dataclass(frozen=True)
 class TaskSpec:
@@ -24,6 +26,8 @@ class TaskSpec:
         instruction: the language instruction that conditions the policy.
         max_steps: control steps (20 Hz) before an episode is cut off as a failure.
         env_kwargs: extra robosuite constructor arguments.
+        object_keys: robosuite position observables of the objects the task moves, in the order it
+            handles them; SimEnv reports them relative to the gripper as `object_offsets`.
     """
 
     name: str
@@ -31,6 +35,7 @@ class TaskSpec:
     instruction: str
     max_steps: int
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    object_keys: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.name or self.name != self.name.lower():
@@ -39,6 +44,12 @@ class TaskSpec:
             raise ValueError(f"TaskSpec {self.name!r}: instruction is empty")
         if self.max_steps <= 0:
             raise ValueError(f"TaskSpec {self.name!r}: max_steps={self.max_steps} must be positive")
+        object.__setattr__(self, "object_keys", tuple(self.object_keys))
+        if len(self.object_keys) > MAX_OBJECTS:
+            raise ValueError(
+                f"TaskSpec {self.name!r}: object_keys {self.object_keys} exceed the {MAX_OBJECTS} slots of "
+                "object_offsets; raise acot.sim.tasks.MAX_OBJECTS"
+            )
         object.__setattr__(self, "env_kwargs", MappingProxyType(dict(self.env_kwargs)))
 
 
@@ -46,8 +57,14 @@ TASKS: Mapping[str, TaskSpec] = MappingProxyType(
     {
         spec.name: spec
         for spec in (
-            TaskSpec("lift", "Lift", "lift the red cube", max_steps=150),
-            TaskSpec("stack", "Stack", "stack the red cube on top of the green cube", max_steps=300),
+            TaskSpec("lift", "Lift", "lift the red cube", max_steps=150, object_keys=("cube_pos",)),
+            TaskSpec(
+                "stack",
+                "Stack",
+                "stack the red cube on top of the green cube",
+                max_steps=300,
+                object_keys=("cubeA_pos", "cubeB_pos"),
+            ),
             TaskSpec(
                 "pick_place_can",
                 "PickPlace",
@@ -55,6 +72,7 @@ TASKS: Mapping[str, TaskSpec] = MappingProxyType(
                 max_steps=400,
                 # One object (the can) in the scene; its target is a fixed bin compartment.
                 env_kwargs={"single_object_mode": 2, "object_type": "can"},
+                object_keys=("Can_pos",),
             ),
         )
     }

@@ -1,7 +1,8 @@
 """The training input pipeline: LeRobot frames -> chunked, normalised, augmented, tokenised micro-batches.
 
     sampler   (frame, key) pairs: a pure function of (seed, step, micro-batch), so any layout/resume agrees
-    dataset   images (frame cache or LeRobot video decode) + fine/coarse action chunks + state, normalised
+    dataset   images (frame cache or LeRobot video decode) + fine/coarse action chunks + state (+ the
+              environment state, a target of model.aux), normalised
     augment   random crop 95% + rotation +-5 deg (non-wrist cameras), colour jitter (all), per-sample seeded
     collate   Observation (resize + tokenise) + targets + the flow noise/time draws of each sample
 
@@ -29,7 +30,7 @@ from torch.utils.data import DataLoader, Dataset
 from acot.data import lerobot_files
 from acot.data.chunks import chunk_delta_timestamps, split_window, window_length
 from acot.data.normalize import Normalizer
-from acot.data.spec import ACTION, STATE, DatasetSpec
+from acot.data.spec import ACTION, ENV_STATE, STATE, DatasetSpec
 from acot.model.config import ModelConfig
 from acot.model.flow import FlowConfig
 from acot.model.observation import Observation
@@ -52,6 +53,7 @@ class EpisodeTable:
 
     actions: np.ndarray  # [N, a] float32
     state: np.ndarray | None  # [N, s] float32
+    env_state: np.ndarray | None  # [N, e] float32, observation.environment_state where the dataset has it
     episode_index: np.ndarray  # [N] int64
     episode_end: np.ndarray  # [N] int64, one past the last dataset index of the frame's episode
     task_index: np.ndarray  # [N] int64
@@ -59,11 +61,14 @@ class EpisodeTable:
 
     @classmethod
     def load(cls, root: Path) -> EpisodeTable:
-        frames = lerobot_files.load_frames(root, [ACTION, STATE])
+        frames = lerobot_files.load_frames(root, [ACTION, STATE, ENV_STATE])
         if "index" in frames:
             frames = frames.sort_values("index", ignore_index=True)
         actions = np.stack(frames[ACTION].to_numpy()).astype(np.float32)
-        state = np.stack(frames[STATE].to_numpy()).astype(np.float32) if STATE in frames else None
+        state, env_state = (
+            np.stack(frames[key].to_numpy()).astype(np.float32) if key in frames else None
+            for key in (STATE, ENV_STATE)
+        )
         episode = frames["episode_index"].to_numpy(np.int64)
         starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
         ends = np.r_[starts[1:], len(episode)]
@@ -72,6 +77,7 @@ class EpisodeTable:
         return cls(
             actions=actions,
             state=state,
+            env_state=env_state,
             episode_index=episode,
             episode_end=episode_end,
             task_index=frames["task_index"].to_numpy(np.int64),
@@ -226,6 +232,22 @@ class ChunkDataset(Dataset):
                 f"the dataset's actions have {table.actions.shape[1]} dims, more than model.action_dim="
                 f"{model.action_dim}; raise model.action_dim"
             )
+        if model.aux.kind == "env_state":
+            if table.env_state is None:
+                raise ValueError(
+                    f"model.aux.kind=env_state regresses observation.environment_state, which {root} lacks; "
+                    "re-convert with benchmark.spec.features.env_state_keys (sim: [object_offsets]) or set model.aux.kind=none"
+                )
+            if "env_state" not in normalizer.offset:
+                raise ValueError(
+                    "the normalisation statistics have no env_state entry; recompute them with `acot stats` on "
+                    f"{root} (it includes observation.environment_state when the dataset has it)"
+                )
+            if table.env_state.shape[1] != model.aux.dim:
+                raise ValueError(
+                    f"observation.environment_state of {root} has {table.env_state.shape[1]} dims but "
+                    f"model.aux.dim={model.aux.dim}; set model.aux.dim={table.env_state.shape[1]}"
+                )
         self.root, self.spec, self.model, self.normalizer = Path(root), spec, model, normalizer
         self.table, self.cache, self.augment, self.seed = table, frame_cache, augment, seed
         self.state_dropout = state_dropout
@@ -272,6 +294,10 @@ class ChunkDataset(Dataset):
             if self.state_dropout > 0:  # own stream: the augmentation draws stay those of a run without it
                 keep = np.random.default_rng([self.seed, key, _STATE_DROP]).random() >= self.state_dropout
                 sample[f"{STATE}_mask"] = torch.tensor(bool(keep))
+        if self.model.aux.kind == "env_state":
+            sample["env_state"] = self.normalizer.normalize(
+                "env_state", torch.from_numpy(self.table.env_state[index])
+            )
         chunks = split_window(window.float(), is_pad.bool(), self.spec.chunk)
         pad = self.model.action_dim - window.shape[-1]  # zero action dims up to the model's width
         for name in ("actions", "coarse_actions"):
@@ -302,6 +328,9 @@ def flow_draws(keys: Sequence[int], seed: int, model: ModelConfig, draws: int) -
     }
 
 
+TARGET_KEYS = ("actions", "action_is_pad", "coarse_actions", "coarse_is_pad")
+
+
 class Collate:
     """List of samples -> {"obs": Observation, targets, masks, flow draws, "key"} (runs in loader workers)."""
 
@@ -314,7 +343,7 @@ class Collate:
         obs = Observation.from_batch(batch, self.model, self.tokenizer)
         out = {
             "obs": obs,
-            **{k: batch[k] for k in ("actions", "action_is_pad", "coarse_actions", "coarse_is_pad")},
+            **{k: batch[k] for k in (*TARGET_KEYS, "env_state") if k in batch},
         }
         out.update(flow_draws(batch["key"].tolist(), self.seed, self.model, self.noise_draws))
         out["key"] = batch["key"]
@@ -334,10 +363,31 @@ def make_loader(
     )
 
 
-def validation_batches(val_frames: np.ndarray, count: int, micro: int, rank: int, world: int) -> list[list]:
-    """This rank's share of ``count`` fixed validation frames, spread evenly over the held-out episodes."""
+def validation_picks(val_frames: np.ndarray, count: int) -> np.ndarray:
+    """``count`` fixed validation frames, spread evenly over the held-out episodes (the same on every rank)."""
     if len(val_frames) == 0 or count == 0:
-        return []
-    picks = val_frames[np.linspace(0, len(val_frames) - 1, min(count, len(val_frames))).round().astype(int)]
+        return np.zeros(0, np.int64)
+    return val_frames[np.linspace(0, len(val_frames) - 1, min(count, len(val_frames))).round().astype(int)]
+
+
+def validation_batches(picks: np.ndarray, micro: int, rank: int, world: int) -> list[list]:
+    """This rank's share of the validation picks, as micro-batches of ``(frame, key)``."""
     items = [(int(f), i) for i, f in enumerate(picks)][rank::world]
     return [items[i : i + micro] for i in range(0, len(items), micro)]
+
+
+def camera_partners(picks: np.ndarray, table: EpisodeTable) -> dict[int, int]:
+    """For each picked frame, the pick that lends it its images for ``val/camera_reliance``: one of the same
+    task from another episode, nearest in episode progress, so the swap changes where the objects are and
+    nothing else (else a pick of another episode, else the frame itself: reliance 0 for that frame)."""
+    index = np.arange(len(table))
+    first = np.r_[True, table.episode_index[1:] != table.episode_index[:-1]]
+    start = np.maximum.accumulate(np.where(first, index, 0))
+    progress = (index - start) / np.maximum(table.episode_end - start, 1)
+    partners = {}
+    for f in map(int, picks):
+        others = picks[table.episode_index[picks] != table.episode_index[f]]
+        same_task = others[table.task_index[others] == table.task_index[f]]
+        pool = same_task if len(same_task) else others
+        partners[f] = int(pool[np.argmin(np.abs(progress[pool] - progress[f]))]) if len(pool) else f
+    return partners

@@ -4,17 +4,18 @@ Open loop means: sample a chunk from the policy for a recorded observation and c
 future actions (no simulator). Reported over the valid (unpadded) steps and the dataset's own action dims:
 
     val/loss, val/action_flow, val/ear_flow   compute_loss with fixed per-sample noise and time
+    val/aux                                   the auxiliary target's error (model.aux), where there is one
     val/action_mse                            MSE of sampled vs recorded actions, normalised space
     val/gripper_accuracy                      open/closed agreement of the gripper dim (discrete encodings)
     val/action_magnitude, val/target_magnitude mean |a| of sampled / recorded actions, raw units
-    val/camera_reliance                       action flow loss with every sample's images swapped for another
-                                              held-out frame's, minus the real one: ~0 means the policy ignores
-                                              its cameras (what a policy that can copy the robot's own state
-                                              learns: see train.data.state_dropout)
+    val/camera_reliance                       action flow loss with every sample's images swapped for those of a
+                                              held-out frame of the same task from another episode, at the
+                                              nearest progress (data.camera_partners), minus the real one: ~0
+                                              means the policy ignores where the objects are (what a policy that
+                                              can copy the robot's own state learns: see train.data.state_dropout)
 
 Every rank evaluates its share of the fixed validation frames; sums are all-reduced, so the numbers do not
-depend on the number of workers (except camera_reliance a little: which frame lends its images depends on how
-the frames are split into micro-batches).
+depend on the number of workers. Batches without ``partner_obs`` lend images within the batch (rolled by one).
 """
 
 from __future__ import annotations
@@ -29,9 +30,22 @@ from acot.data.spec import DatasetSpec
 from acot.model.observation import Observation
 from acot.model.policy import ACoTPolicy
 from acot.train.config import TrainConfig
+from acot.train.step import LOSS_KEYS
 
 _KEYS = (
-    *("loss", "action_flow", "ear_flow", "samples", "se", "steps", "grip_ok", "grip_n", "mag", "tgt_mag"),
+    *(
+        "loss",
+        "action_flow",
+        "ear_flow",
+        "aux",
+        "samples",
+        "se",
+        "steps",
+        "grip_ok",
+        "grip_n",
+        "mag",
+        "tgt_mag",
+    ),
     *("swap_flow", "swap_ref_flow", "swap_n"),
 )
 
@@ -52,8 +66,9 @@ def evaluate(
         b = batch["actions"].shape[0]
         with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
             out = fixed_draw_loss(policy, batch)
-            if b > 1:
-                swapped = fixed_draw_loss(policy, batch, _swap_cameras(batch["obs"]))
+            partner = batch.get("partner_obs")
+            if partner is not None or b > 1:
+                swapped = fixed_draw_loss(policy, batch, _swap_cameras(batch["obs"], partner))
                 sums["swap_flow"] += swapped["action_flow"].item() * b
                 sums["swap_ref_flow"] += out["action_flow"].item() * b
                 sums["swap_n"] += b
@@ -64,7 +79,7 @@ def evaluate(
                 noise=batch["noise"],
                 coarse_noise=batch["coarse_noise"],
             )["actions"].float()
-        for key in ("loss", "action_flow", "ear_flow"):
+        for key in LOSS_KEYS:
             sums[key] += 0.0 if out[key] is None else out[key].item() * b
         sums["samples"] += b
         valid = ~batch["action_is_pad"]  # [b, H]
@@ -87,6 +102,8 @@ def evaluate(
     if s["samples"] == 0:
         return {}
     metrics = {f"val/{k}": s[k] / s["samples"] for k in ("loss", "action_flow", "ear_flow")}
+    if policy.aux is not None:
+        metrics["val/aux"] = s["aux"] / s["samples"]
     metrics["val/action_mse"] = s["se"] / max(s["steps"], 1)
     metrics["val/action_magnitude"] = s["mag"] / max(s["steps"], 1)
     metrics["val/target_magnitude"] = s["tgt_mag"] / max(s["steps"], 1)
@@ -110,13 +127,16 @@ def fixed_draw_loss(policy: ACoTPolicy, batch: dict, obs: Observation | None = N
         noise=batch["noise"],
         coarse_noise=batch["coarse_noise"],
         time=batch["time"],
+        env_state=batch.get("env_state"),
     )
 
 
-def _swap_cameras(obs: Observation) -> Observation:
-    """Every sample gets the next sample's images (validation frames are spread over the held-out episodes)."""
-    return dataclasses.replace(
-        obs,
-        images={k: v.roll(1, 0) for k, v in obs.images.items()},
-        image_masks={k: m.roll(1, 0) for k, m in obs.image_masks.items()},
-    )
+def _swap_cameras(obs: Observation, partner: Observation | None) -> Observation:
+    """Every sample gets its partner's images (or, without partners, the next sample's in the batch)."""
+    if partner is None:
+        return dataclasses.replace(
+            obs,
+            images={k: v.roll(1, 0) for k, v in obs.images.items()},
+            image_masks={k: m.roll(1, 0) for k, m in obs.image_masks.items()},
+        )
+    return dataclasses.replace(obs, images=dict(partner.images), image_masks=dict(partner.image_masks))

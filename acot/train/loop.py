@@ -33,7 +33,7 @@ from acot.train.ema import EMA
 from acot.train.evaluate import evaluate
 from acot.train.frame_cache import cache_bytes, open_frame_cache
 from acot.train.schedule import build_scheduler
-from acot.train.step import FlowLoss, TrainState, to_device, train_step
+from acot.train.step import LOSS_KEYS, FlowLoss, TrainState, to_device, train_step
 from acot.train.tracking import HistorySink, MetricSink, MlflowSink
 
 log = logging.getLogger(__name__)
@@ -240,8 +240,13 @@ def build_data(job: TrainJob, env: Dist, layout: BatchLayout, start_step: int):
     )
     val_set = D.ChunkDataset(**common, augment=None)
     val_collate = D.Collate(job.model, cfg.seed + 1, 1)
-    val_items = D.validation_batches(val_frames, cfg.data.val_samples, layout.micro, env.rank, env.world_size)
-    val_batches = [to_device(val_collate([val_set[i] for i in items]), env.device) for items in val_items]
+    picks = D.validation_picks(val_frames, cfg.data.val_samples)
+    partners = D.camera_partners(picks, table)
+    val_batches = []
+    for items in D.validation_batches(picks, layout.micro, env.rank, env.world_size):
+        batch = to_device(val_collate([val_set[i] for i in items]), env.device)
+        lenders = val_collate([val_set[(partners[f], key)] for f, key in items])
+        val_batches.append({**batch, "partner_obs": lenders["obs"].to(env.device)})
     return loader, val_batches
 
 
@@ -289,7 +294,7 @@ class _Meter:
     Throughput counts only data loading + train_step time, not validation or checkpointing.
     """
 
-    KEYS = ("loss", "action_flow", "ear_flow", "grad_norm", "lr")
+    KEYS = (*LOSS_KEYS, "grad_norm", "lr")
 
     def __init__(self):
         self.sums, self.n, self.wait, self.busy = np.zeros(len(self.KEYS)), 0, 0.0, 0.0
@@ -312,9 +317,10 @@ class _Meter:
 
 
 def _progress(step: int, steps: int, row: dict[str, float]) -> str:
+    aux = f", aux {row['aux']:.4f}" if row["aux"] else ""
     return (
-        f"step {step}/{steps} loss {row['loss']:.4f} (action {row['action_flow']:.4f}, ear {row['ear_flow']:.4f}) "
-        f"{row['samples_per_s']:.1f} samples/s, eta {(steps - step) * row['step_time_s']:.0f}s"
+        f"step {step}/{steps} loss {row['loss']:.4f} (action {row['action_flow']:.4f}, ear {row['ear_flow']:.4f}"
+        f"{aux}) {row['samples_per_s']:.1f} samples/s, eta {(steps - step) * row['step_time_s']:.0f}s"
     )
 
 

@@ -18,6 +18,8 @@ from acot.model.policy import ACoTPolicy
 from acot.train.ema import EMA
 
 TARGETS = ("actions", "coarse_actions", "action_is_pad", "coarse_is_pad", "noise", "coarse_noise", "time")
+OPTIONAL_TARGETS = ("env_state",)  # present when the model has an auxiliary head (model.aux)
+LOSS_KEYS = ("loss", "action_flow", "ear_flow", "aux")  # None (skipped) where the variant lacks the part
 
 
 class FlowLoss(nn.Module):
@@ -38,6 +40,7 @@ class FlowLoss(nn.Module):
             noise=targets["noise"],
             coarse_noise=targets["coarse_noise"],
             time=targets["time"],
+            env_state=targets.get("env_state"),
         )
 
 
@@ -52,7 +55,7 @@ class TrainState:
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    out = {k: v.to(device, non_blocking=True) for k, v in batch.items() if k in TARGETS}
+    out = {k: v.to(device, non_blocking=True) for k, v in batch.items() if k in TARGETS + OPTIONAL_TARGETS}
     out["obs"] = batch["obs"].to(device)
     return out
 
@@ -67,7 +70,7 @@ def train_step(
     """Accumulate gradients over the micro-batches, clip, step AdamW + schedule + EMA. -> this rank's metrics."""
     state.optimizer.zero_grad(set_to_none=True)
     n = len(micro_batches)
-    totals = {"loss": 0.0, "action_flow": 0.0, "ear_flow": 0.0}
+    totals = dict.fromkeys(LOSS_KEYS, 0.0)
     device_type = micro_batches[0]["actions"].device.type
     for i, batch in enumerate(micro_batches):
         # Only the last micro-batch all-reduces gradients (DDP); the others accumulate locally.
@@ -79,7 +82,7 @@ def train_step(
         )
         autocast = torch.autocast(device_type, dtype=autocast_dtype, enabled=autocast_dtype is not None)
         with sync, autocast:
-            out = state.loss_fn(batch["obs"], **{k: batch[k] for k in TARGETS})
+            out = state.loss_fn(batch["obs"], **{k: v for k, v in batch.items() if k != "obs"})
             (out["loss"] / n).backward()
         for key in totals:
             if out.get(key) is not None:

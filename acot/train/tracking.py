@@ -177,8 +177,8 @@ def plot_loss_curves(run_dir: Path, out: Path) -> Path:
 
     history = read_history(run_dir)
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(11, 4))
-    for key in ("loss", "action_flow", "ear_flow", "val/loss"):
-        if history.get(key):
+    for key in ("loss", "action_flow", "ear_flow", "aux", "val/loss"):
+        if history.get(key) and any(v for _, v in history[key]):
             steps, values = zip(*history[key])
             ax_loss.plot(steps, values, label=key)
     ax_loss.set_yscale("log")

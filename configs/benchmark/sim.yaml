@@ -8,6 +8,10 @@ spec:
   features:
     cameras: {agentview_image: front, robot0_eye_in_hand_image: wrist}
     state_keys: [robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos]
+    # each moved object's position minus the gripper's (acot.sim.env) as observation.environment_state,
+    # a training target of model.aux, never a policy input (2 object slots x 3; Lift and PickPlaceCan use one)
+    env_state_keys: [object_offsets]
+    env_state_dim: 6
     image_fix: none     # acot.sim renders upright already
 sim:
   tasks: [lift, stack, pick_place_can]

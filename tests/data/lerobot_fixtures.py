@@ -20,7 +20,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from acot.data.spec import ACTION, STATE, DatasetSpec
+from acot.data.spec import ACTION, ENV_STATE, STATE, DatasetSpec
 
 STATE_DIM = 8  # ee_pos (3) + ee_ori (3) + gripper_states (2), the LIBERO proprio layout
 DEFAULT_TASKS = ("pick up the red cube", "put the can into the bin on the left")
@@ -66,6 +66,11 @@ def synthetic_episode(
             y, x = (i * 3 + 5 * c) % (h - side), (i * 2) % (w - side)
             frames[i, y : y + side, x : x + side] = 255
         episode[key] = frames
+        if c == 0 and spec.features.env_state_keys:  # the front square's corner: a function of the pixels
+            corner = np.stack([(np.arange(length) * 3) % (h - side), (np.arange(length) * 2) % (w - side)], 1)
+            env = np.zeros((length, spec.features.env_state_dim), np.float32)
+            env[:, :2] = corner / h
+            episode[ENV_STATE] = env
     return episode
 
 
@@ -119,7 +124,7 @@ def _features(spec: DatasetSpec, episode: dict) -> dict:
         key: {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
         for key in spec.features.image_features
     }
-    for key in (STATE, ACTION):
+    for key in (STATE, ENV_STATE, ACTION):
         if key in episode:
             features[key] = {"dtype": "float32", "shape": (episode[key].shape[1],), "names": None}
     return features

@@ -102,6 +102,39 @@ def test_state_from_joints_and_idle_tail_trim(tmp_path):
     assert ds[0][STATE].shape == (9,) and len(ds) == 60 - report["trimmed_frames"]
 
 
+def test_environment_state_is_padded_to_one_width_and_has_statistics(tmp_path):
+    """Tasks with different objects (widths 4 and 6) share one zero-padded observation.environment_state."""
+    from acot.data.stats import compute_stats, lerobot_episode_source
+    from acot.train.data import EpisodeTable
+
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for i, width in enumerate((4, 6)):
+        path = write_libero_file(raw / f"task{i}.hdf5", f"task {i}", lengths=(14,), seed=i)
+        with h5py.File(path, "a") as f:
+            f["data/demo_0/obs/object"] = np.arange(14 * width, dtype=np.float64).reshape(14, width) + i
+    fm = FeatureMap(env_state_keys=("object",), env_state_dim=7)
+    spec = DatasetSpec(name="libero", image_size=(32, 32), features=fm)
+    convert(raw, tmp_path / "out", spec, ConvertConfig(repo_id="local/libero", workers=1))
+    table = EpisodeTable.load(tmp_path / "out")
+    assert table.env_state.shape == (28, 7)
+    np.testing.assert_array_equal(table.env_state[:14, :4], np.arange(56).reshape(14, 4))
+    np.testing.assert_array_equal(table.env_state[:14, 4:], 0)  # the narrower task is padded
+    np.testing.assert_array_equal(table.env_state[14:, :6], np.arange(84).reshape(14, 6) + 1)
+    stats = compute_stats(lerobot_episode_source(tmp_path / "out", spec.chunk))
+    assert stats["env_state"]["count"] == 28 and len(stats["env_state"]["mean"]) == 7
+    np.testing.assert_allclose(stats["env_state"]["mean"], table.env_state.mean(0), rtol=1e-6)
+    assert validate_dataset(tmp_path / "out", spec, progress=False).ok
+
+    too_narrow = DatasetSpec(
+        name="libero", image_size=(32, 32), features=FeatureMap(env_state_keys=("object",), env_state_dim=5)
+    )
+    with pytest.raises(ValueError, match="env_state_dim to at least 6"):
+        convert(raw, tmp_path / "narrow", too_narrow, ConvertConfig(repo_id="local/libero", workers=1))
+    with pytest.raises(ValueError, match="env_state_dim"):
+        FeatureMap(env_state_keys=("object",))
+
+
 def test_missing_key_names_file_demo_and_key(tmp_path):
     raw = write_libero_file(tmp_path / "a.hdf5", "x", lengths=(12,))
     spec = DatasetSpec(

@@ -268,6 +268,16 @@ def test_missing_camera_and_state(tmp_path):
     assert {f.feature for f in findings} == {WRIST, STATE}
 
 
+def test_declared_environment_state_that_is_missing_warns(clean_root):
+    with_env = dataclasses.replace(
+        SPEC, features=dataclasses.replace(SPEC.features, env_state_keys=("object",), env_state_dim=4)
+    )
+    report = validate_dataset(clean_root, with_env, progress=False)
+    (finding,) = only(report, "features")
+    assert report.ok and finding.severity == "warning" and finding.feature == "observation.environment_state"
+    assert "model.aux" in finding.message
+
+
 def test_action_dim_mismatch(tmp_path):
     six = dataclasses.replace(
         SPEC, action_space=ActionSpace(dim=6, low=(-1,) * 6, high=(1,) * 6, gripper_index=5)

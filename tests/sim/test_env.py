@@ -26,7 +26,13 @@ def test_observation_layout(env):
         "robot0_gripper_qpos": (2,),
         "robot0_joint_pos": (7,),
         "object": (10,),
+        "object_offsets": (6,),
     }
+    # the cube minus the gripper (robosuite's gripper_to_cube_pos), then an unused slot
+    state = env.privileged_state()
+    np.testing.assert_allclose(obs["object_offsets"][:3], state["cube_pos"] - state["robot0_eef_pos"])
+    np.testing.assert_allclose(obs["object_offsets"][:3], state["gripper_to_cube_pos"], atol=1e-9)
+    np.testing.assert_array_equal(obs["object_offsets"][3:], 0.0)
 
 
 def test_images_are_upright(env):
@@ -96,6 +102,8 @@ def test_task_registry():
         get_task("lfit")
     with pytest.raises(ValueError, match="lower-case"):
         TaskSpec("Lift", "Lift", "x", max_steps=1)
+    with pytest.raises(ValueError, match="MAX_OBJECTS"):
+        TaskSpec("lift", "Lift", "x", max_steps=1, object_keys=("a_pos", "b_pos", "c_pos"))
 
 
 def test_a_second_instance_builds_the_same_scene(env, profile32):

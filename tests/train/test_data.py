@@ -170,3 +170,23 @@ def test_state_dropout_needs_the_continuous_state_token(parts, spec):
         root, spec, stateless, norm, table, frame_cache=cache, augment=None, seed=0, state_dropout=0.2
     )
     assert D.Collate(stateless, seed=0, noise_draws=1)([ds[(3, k)] for k in range(4)])["obs"].state is None
+
+
+def test_camera_partners_share_the_task_not_the_episode(dataset):
+    root, _ = dataset
+    table = D.EpisodeTable.load(root)  # 4 episodes x 30 frames; tasks alternate (episodes 0, 2 and 1, 3)
+    picks = D.validation_picks(np.arange(len(table)), 12)
+    partners = D.camera_partners(picks, table)
+    assert set(partners) == set(picks.tolist())
+    for f, p in partners.items():
+        assert table.episode_index[p] != table.episode_index[f]
+        assert table.task_index[p] == table.task_index[f]
+        assert abs(p % 30 - f % 30) <= 11  # the nearest progress among the picks of the other episode
+    # A task held out in one episode only lends from another task; a single frame keeps its own images.
+    only = np.array([5, 40])  # episodes 0 and 1: different tasks
+    assert D.camera_partners(only, table) == {5: 40, 40: 5}
+    assert D.camera_partners(np.array([7]), table) == {7: 7}
+    # Ranks split the same picks: together they cover every pick exactly once.
+    shares = [D.validation_batches(picks, 2, rank, 2) for rank in range(2)]
+    covered = sorted(f for share in shares for batch in share for f, _ in batch)
+    assert covered == sorted(picks.tolist())

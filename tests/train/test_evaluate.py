@@ -34,3 +34,24 @@ def test_camera_reliance_is_zero_exactly_when_images_cannot_reach_the_actions(da
     blind = evaluate(policy, batches, spec, norm, cfg, None)
     assert blind["val/camera_reliance"] == 0.0
     assert blind["val/action_flow"] > 0
+
+
+def test_camera_reliance_uses_the_partner_images_when_given(dataset, spec):
+    root, stats = dataset
+    model = model_config_from_dict(MODEL)
+    norm = Normalizer.from_stats(load_stats(stats))
+    table = D.EpisodeTable.load(root)
+    ds = D.ChunkDataset(root, spec, model, norm, table, frame_cache=None, augment=None, seed=0)
+    collate = D.Collate(model, seed=1, noise_draws=1)
+    frames = [0, 35, 70]
+    batch = collate([ds[(f, i)] for i, f in enumerate(frames)])
+    torch.manual_seed(0)
+    policy = ACoTPolicy(model).eval()
+    cfg = train_config()
+    own = evaluate(policy, [{**batch, "partner_obs": batch["obs"]}], spec, norm, cfg, None)
+    assert own["val/camera_reliance"] == 0.0  # lending a frame its own images changes nothing
+    # other episodes of the same tasks; the fixture draws the same images at the same frame index, so later ones
+    lent = collate([ds[(f, i)] for i, f in enumerate([75, 110, 25])])
+    other = evaluate(policy, [{**batch, "partner_obs": lent["obs"]}], spec, norm, cfg, None)
+    assert other["val/camera_reliance"] != 0.0
+    assert other["val/action_flow"] == own["val/action_flow"]

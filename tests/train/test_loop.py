@@ -35,3 +35,45 @@ def test_fault_then_rerun_resumes_to_the_uninterrupted_result(tmp_path, make_job
     assert json.loads((tmp_path / "faulty" / RESULT_FILE).read_text())["step"] == 6
     again = train(job, Dist())  # a finished run: nothing left to train
     assert again["steps_this_attempt"] == 0 and again["step"] == 6
+
+
+def test_auxiliary_environment_state_target_trains_and_is_reported(tmp_path, spec):
+    """model.aux=env_state end to end: dataset column -> statistics -> normalised target -> loss -> metrics;
+    and a dataset without the column is refused with the fix."""
+    import dataclasses
+
+    from acot.configs import from_dict
+    from acot.data.spec import DatasetSpec, FeatureMap
+    from acot.data.stats import compute_stats, lerobot_episode_source, load_stats, save_stats
+    from acot.model.config import AuxConfig, model_config_from_dict
+    from acot.train.loop import TrainJob
+    from tests.data.lerobot_fixtures import make_lerobot_dataset
+    from tests.train.conftest import MODEL, SPEC, train_config
+
+    features = {**SPEC["features"], "env_state_keys": ["object"], "env_state_dim": 3}
+    env_spec = from_dict(DatasetSpec, {**SPEC, "features": features})
+    root = make_lerobot_dataset(tmp_path / "data", env_spec, num_episodes=4, length=30)
+    save_stats(compute_stats(lerobot_episode_source(root, env_spec.chunk)), tmp_path / "stats.json")
+    stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
+    model = dataclasses.replace(model_config_from_dict(MODEL), aux=AuxConfig(kind="env_state", dim=3))
+    job = TrainJob(
+        train_config(steps=30, log_every=10, eval_every=30, optim={"lr": 1e-3, "warmup_steps": 3}),
+        model,
+        env_spec,
+        root,
+        stats,
+        tmp_path / "run",
+    )
+    result = train(job, Dist())
+    history = read_history(tmp_path / "run")
+    aux = [v for _, v in history["aux"]]
+    assert result["step"] == 30 and len(aux) == 3 and result["aux"] == aux[-1]
+    assert aux[-1] < 0.9 * aux[0]  # it is being fitted (test_aux.py checks it can be learnt outright)
+    assert "val/aux" in history
+
+    plain_spec = from_dict(DatasetSpec, SPEC)
+    assert isinstance(plain_spec.features, FeatureMap) and not plain_spec.features.env_state_keys
+    plain_root = make_lerobot_dataset(tmp_path / "plain", plain_spec, num_episodes=4, length=30)
+    bad = dataclasses.replace(job, dataset=plain_root, spec=plain_spec, run_dir=tmp_path / "bad")
+    with pytest.raises(ValueError, match="env_state_keys"):
+        train(bad, Dist())
