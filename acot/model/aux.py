@@ -1,16 +1,21 @@
-"""Auxiliary training targets read from the prefix cache: a training-only shortcut to what the cameras show.
+"""Environment-state targets: privileged simulator state as a training signal for what the cameras show.
 
 The action loss teaches a tower trained from scratch where objects are only through the noisy flow targets of
-whole action chunks, and slowly: on `sim` a policy given the cube's pose in its state lifts it after 800 steps,
-one that must read it from 64 px images needs ~2400 (README). Where the demos carry privileged simulator
-state (``observation.environment_state``: object poses, relative to the gripper among them), regressing it
-from the prefix supervises localisation directly, through the same K/V the action expert attends to.
+whole action chunks, and slowly. On `sim` the same policy given each object's offset from the gripper in its
+state solves 88/90 suite trials after 10 minutes, against ~24% from 64 px images (README): reading positions
+from pixels is the whole gap. Where the demos carry that state (``observation.environment_state``, E), these
+components supervise it directly:
 
-    none        no auxiliary target (the official model; every real-robot or LIBERO dataset)
-    env_state   E [b, e]: learned queries attend over the last LLM layer's prefix K/V, an MLP reads E out;
-                loss = weight * mean squared error of the normalised E
+    none              no target (the official model; real-robot and LIBERO datasets have no E)
+    env_state         training-only: learned queries attend over the last LLM layer's prefix K/V, an MLP
+                      regresses E; the action expert reads the same K/V
+    env_state_token   an estimator over the image tokens regresses E, and its estimate enters the prefix as
+                      one more token (after the state token): a learned state estimator that the policy
+                      conditions on at inference, when E itself is unknown; `aux.teacher_forcing` of the
+                      training samples get the true E in that token instead
 
-Only `compute_loss` calls the head: inference, export and serving never need environment state.
+Both add ``aux.weight`` * the mean squared error of the normalised E to the loss. Inference, export and
+serving never need E.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from acot.model.gemma import KVCache
 
 
 class EnvStateHead(nn.Module):
-    """Prefix cache -> predicted normalised environment state [b, e]."""
+    """`env_state`: prefix cache -> predicted normalised environment state [b, e]."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -40,7 +45,7 @@ class EnvStateHead(nn.Module):
     def reset_parameters(self) -> None:
         nn.init.normal_(self.queries, std=0.02)
 
-    def forward(self, cache: KVCache, prefix_mask: Tensor) -> Tensor:  # -> [b, e]
+    def forward(self, estimate: Tensor | None, cache: KVCache, prefix_mask: Tensor) -> Tensor:  # -> [b, e]
         # The last layer's K/V have passed through every prefix layer, so fitting them shapes all of them.
         keys = cache.keys[-1].mean(dim=1)  # [b, T, d] (K/V heads averaged, as in the IAR)
         values = cache.values[-1].mean(dim=1)
@@ -49,11 +54,68 @@ class EnvStateHead(nn.Module):
         return self.readout(pooled.flatten(1))
 
 
-AUX_HEADS: dict[str, Callable[[ModelConfig], nn.Module]] = {"env_state": EnvStateHead}
+class StateEstimator(nn.Module):
+    """`env_state_token`, in the VLM: image tokens [b, n, w] -> estimated normalised E [b, e] and its prefix
+    token [b, 1, w]. Multi-head attention of learned queries over the (valid) tokens of all cameras."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        aux, w = cfg.aux, cfg.llm.width
+        self.num_heads = cfg.aux.num_heads
+        self.queries = nn.Parameter(torch.empty(aux.num_queries, w))  # [q, w]
+        self.k_proj, self.v_proj = nn.Linear(w, w), nn.Linear(w, w)
+        self.readout = nn.Sequential(
+            nn.Linear(aux.num_queries * w, aux.hidden), nn.GELU(), nn.Linear(aux.hidden, aux.dim)
+        )
+        self.token_proj = nn.Linear(aux.dim, w)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.normal_(self.queries, std=0.02)
+
+    def forward(
+        self, image_tokens: Tensor, image_mask: Tensor, teacher: tuple[Tensor, Tensor] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """-> (estimate [b, e], token [b, 1, w]). ``teacher`` = (true E [b, e], forced [b] bool): forced
+        samples' tokens carry the true E (training only; the estimate is still returned for the loss)."""
+        b, n, w = image_tokens.shape
+
+        def heads(x: Tensor) -> Tensor:  # [b, m, w] -> [b, h, m, w / h]
+            return x.unflatten(-1, (self.num_heads, -1)).transpose(1, 2)
+
+        q = heads(self.queries.expand(b, *self.queries.shape))
+        k, v = heads(self.k_proj(image_tokens)), heads(self.v_proj(image_tokens))
+        pooled = F.scaled_dot_product_attention(q, k, v, attn_mask=image_mask[:, None, None, :])
+        estimate = self.readout(pooled.transpose(1, 2).flatten(1))  # [b, e]
+        fed = estimate
+        if teacher is not None:
+            truth, forced = teacher
+            fed = torch.where(forced[:, None], truth.to(estimate.dtype), estimate)
+        return estimate, self.token_proj(fed)[:, None, :]
+
+
+class PrefixEstimate(nn.Module):
+    """`env_state_token`'s loss side: the estimate the VLM's StateEstimator already put in the prefix."""
+
+    def forward(self, estimate: Tensor | None, cache: KVCache, prefix_mask: Tensor) -> Tensor:
+        assert estimate is not None, "the VLM builds a StateEstimator for env_state_token"
+        return estimate
+
+
+AUX_HEADS: dict[str, Callable[[ModelConfig], nn.Module]] = {
+    "env_state": EnvStateHead,
+    "env_state_token": lambda cfg: PrefixEstimate(),
+}
 
 
 def build_aux(cfg: ModelConfig) -> nn.Module | None:
+    """The loss-side component: (prefix estimate, cache, prefix mask) -> predicted E [b, e]."""
     return None if cfg.aux.kind == "none" else AUX_HEADS[cfg.aux.kind](cfg)
+
+
+def build_estimator(cfg: ModelConfig) -> StateEstimator | None:
+    """The inference-side component, in the VLM: only `env_state_token` conditions the policy on E."""
+    return StateEstimator(cfg) if cfg.aux.kind == "env_state_token" else None
 
 
 def aux_loss(prediction: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:

@@ -20,7 +20,7 @@ VISION_STEMS = ("patch", "conv")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
-AUX_KINDS = ("none", "env_state")
+AUX_KINDS = ("none", "env_state", "env_state_token")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
@@ -213,18 +213,25 @@ class FlowConfig:
 
 @dataclass(frozen=True)
 class AuxConfig:
-    """A training-only auxiliary target (acot/model/aux.py): `env_state` regresses the dataset's
-    observation.environment_state (privileged simulator state, `dim` wide) from the prefix K/V."""
+    """Environment-state targets (acot/model/aux.py): `env_state` regresses the dataset's
+    observation.environment_state (privileged simulator state, `dim` wide) from the prefix K/V (training
+    only); `env_state_token` estimates it from the image tokens and feeds the estimate as a prefix token."""
 
     kind: str = "none"
     dim: int = 0  # width of observation.environment_state (the benchmark's spec.features.env_state_dim)
     weight: float = 1.0  # added to the loss as weight * MSE of the normalised state
     num_queries: int = 4
+    num_heads: int = 4  # env_state_token's attention over the image tokens (must divide llm.width)
     hidden: int = 256
+    # env_state_token: fraction of training samples whose token carries the true E instead of the estimate,
+    # so the policy learns to rely on the token as it would on a sensor (inference always uses the estimate)
+    teacher_forcing: float = 0.0
 
     def __post_init__(self) -> None:
         _check_choice("aux.kind", self.kind, AUX_KINDS)
-        _check_positive("AuxConfig", num_queries=self.num_queries, hidden=self.hidden)
+        _check_positive(
+            "AuxConfig", num_queries=self.num_queries, num_heads=self.num_heads, hidden=self.hidden
+        )
         if self.kind != "none" and (not isinstance(self.dim, int) or self.dim < 1):
             raise ValueError(
                 f"aux.kind={self.kind!r} needs aux.dim, the width of observation.environment_state "
@@ -233,6 +240,16 @@ class AuxConfig:
         if not self.weight > 0:
             raise ValueError(
                 f"aux.weight must be > 0, got {self.weight!r}; use aux.kind=none to turn it off."
+            )
+        if not 0.0 <= self.teacher_forcing < 1.0:
+            raise ValueError(
+                f"aux.teacher_forcing must be in [0, 1), got {self.teacher_forcing!r}: it is the fraction of "
+                "training samples whose estimate token carries the true state (1 would never train on the estimate)."
+            )
+        if self.teacher_forcing > 0 and self.kind != "env_state_token":
+            raise ValueError(
+                f"aux.teacher_forcing={self.teacher_forcing} needs aux.kind=env_state_token (only that kind feeds "
+                f"an estimate token to force); got aux.kind={self.kind!r}."
             )
 
 
@@ -321,6 +338,11 @@ class ModelConfig:
             )
         if self.uses_iar:
             self._validate_iar()
+        if self.aux.kind == "env_state_token" and self.llm.width % self.aux.num_heads:
+            raise ValueError(
+                f"aux.num_heads={self.aux.num_heads} must divide llm.width={self.llm.width} (the estimator "
+                "attends over the image tokens at the LLM width)."
+            )
 
     def _validate_iar(self) -> None:
         iar, llm = self.iar, self.llm

@@ -8,7 +8,8 @@ Legend (paper -> code):
     IAR, implicit action reasoner     self.iar
     Z_im, implicit guidance           guides["implicit"] = iar(cache)          [b, L, w_act]
     AGP, action-guided prediction     self.guidance (NoGuidance / SingleGuidance / DualGuidance)
-    (ours) auxiliary target           self.aux (None / EnvStateHead): training-only, env_state [b, e]
+    (ours) environment-state target   self.aux (None / EnvStateHead / PrefixEstimate) and, for
+                                      env_state_token, self.vlm.estimator: env_state [b, e] (aux.py)
     action chunk a, horizon H         actions [b, H, a], cfg.action_horizon
     flow time t (t=1 noise)           t [b]; x_t = t * noise + (1 - t) * x, u = noise - x
 
@@ -83,21 +84,25 @@ class ACoTPolicy(nn.Module):
         }
         if self.vlm.state_proj is not None:
             parts["projections"].append(self.vlm.state_proj)
+        if self.vlm.estimator is not None:
+            parts.setdefault("aux", []).append(self.vlm.estimator)
         if self.ear is not None:
             parts["ear_expert"] = [experts["ear"]]
             parts["projections"].append(self.ear)
         if self.iar is not None:
             parts["glue"].append(self.iar)
         if self.aux is not None:
-            parts["aux"] = [self.aux]
+            parts.setdefault("aux", []).append(self.aux)
         return parts
 
     # -----------------------------------------------------------------------------------------------------
     # Shared pieces
     # -----------------------------------------------------------------------------------------------------
 
-    def encode_prefix(self, obs: Observation) -> tuple[Prefix, KVCache]:
-        prefix = self.vlm(obs)
+    def encode_prefix(
+        self, obs: Observation, teacher: tuple[Tensor, Tensor] | None = None
+    ) -> tuple[Prefix, KVCache]:
+        prefix = self.vlm(obs, teacher)
         mask = prefix.mask
         cache = self.decoder.prefill(
             "llm", prefix.tokens, prefix_attention_mask(mask), prefix_positions(mask)
@@ -138,16 +143,20 @@ class ACoTPolicy(nn.Module):
         coarse_noise: Tensor | None = None,  # [b * noise_draws, H_ref, a]
         time: Tensor | None = None,  # [b * noise_draws]; Beta(1.5, 1) when None, shared by both flows
         env_state: Tensor | None = None,  # [b, e] normalised; required with an auxiliary head
+        env_state_forced: Tensor | None = None,  # [b] bool: the estimate token carries env_state (teacher)
     ) -> dict[str, Tensor | None]:
         """Flow-matching loss. Keys: `loss` (scalar), `action_flow`, `ear_flow` (None without EAR), `aux`
         (None without an auxiliary head) and `*_per_sample` [b] (averaged over noise draws and valid steps)."""
         cfg = self.cfg
-        self._check_targets(obs, actions, coarse_actions, noise_draws, env_state)
-        prefix, cache = self.encode_prefix(obs)
+        self._check_targets(obs, actions, coarse_actions, noise_draws, env_state, env_state_forced)
+        teacher = None if env_state_forced is None else (env_state, env_state_forced.bool())
+        prefix, cache = self.encode_prefix(obs, teacher)
         guides: dict[str, Tensor] = {}
         if self.iar is not None:
             guides["implicit"] = self.iar(cache, prefix.mask)  # once per observation, before repeating
-        aux = aux_loss(self.aux(cache, prefix.mask), env_state) if self.aux is not None else (None, None)
+        aux = (None, None)
+        if self.aux is not None:
+            aux = aux_loss(self.aux(prefix.estimate, cache, prefix.mask), env_state)
 
         prefix_mask = prefix.mask
         if noise_draws > 1:  # k flow samples per observation share its prefix pass (rows observation-major)
@@ -205,6 +214,7 @@ class ACoTPolicy(nn.Module):
         coarse_actions: Tensor | None,
         noise_draws: int,
         env_state: Tensor | None,
+        env_state_forced: Tensor | None = None,
     ) -> None:
         cfg, b = self.cfg, obs.batch_size
         if actions.shape != (b, cfg.action_horizon, cfg.action_dim):
@@ -223,6 +233,11 @@ class ACoTPolicy(nn.Module):
             raise ValueError(
                 f"model.aux.kind={cfg.aux.kind!r} needs env_state [b, aux.dim] = {[b, cfg.aux.dim]}, got {got}; "
                 "train on a dataset with observation.environment_state or set model.aux.kind=none."
+            )
+        if env_state_forced is not None and (self.vlm.estimator is None or env_state_forced.shape != (b,)):
+            raise ValueError(
+                f"env_state_forced [b] = {[b]} (got {list(env_state_forced.shape)}) is teacher forcing of the "
+                f"estimate token: it needs model.aux.kind=env_state_token (got {cfg.aux.kind!r})."
             )
 
     # -----------------------------------------------------------------------------------------------------

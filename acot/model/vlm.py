@@ -1,4 +1,5 @@
-"""Prefix embedding of the PaliGemma-style VLM: camera images + prompt (+ an optional state token).
+"""Prefix embedding of the PaliGemma-style VLM: camera images + prompt (+ an optional state token, + an
+optional estimated-environment-state token: model.aux=env_state_token, acot/model/aux.py).
 
 The LLM layers themselves live in the shared decoder (gemma.MultiExpertGemma, stream "llm"): one
 `decoder.prefill` over these tokens yields the per-layer K/V cache that the EAR, the action expert and the
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from acot.model.aux import build_estimator
 from acot.model.config import ModelConfig
 from acot.model.observation import Observation
 from acot.model.siglip import SigLIP
@@ -20,8 +22,9 @@ from acot.model.siglip import SigLIP
 
 @dataclass(frozen=True)
 class Prefix:
-    tokens: Tensor  # [b, T, w_llm], T = cameras * patches + max_token_len (+ 1 state token)
+    tokens: Tensor  # [b, T, w_llm], T = cameras * patches + max_token_len (+ 1 state token) (+ 1 estimate)
     mask: Tensor  # [b, T] bool, False for absent cameras and prompt padding
+    estimate: Tensor | None = None  # [b, e] the estimated normalised environment state (env_state_token)
 
 
 class VLM(nn.Module):
@@ -36,8 +39,10 @@ class VLM(nn.Module):
         # pi0-style continuous state: one prefix token, so the experts and the IAR all see it through the
         # cache. (The discrete-state mode writes the state into the prompt instead; see tokenizer.py.)
         self.state_proj = nn.Linear(cfg.state_dim, width) if cfg.state_mode == "continuous" else None
+        self.estimator = build_estimator(cfg)
 
-    def forward(self, obs: Observation) -> Prefix:
+    def forward(self, obs: Observation, teacher: tuple[Tensor, Tensor] | None = None) -> Prefix:
+        """``teacher``: (true E, forced mask) for env_state_token's teacher forcing (training only)."""
         b = obs.batch_size
         images = torch.stack([obs.images[k] for k in self.image_keys], dim=1)  # [b, c, 3, S, S]
         patches = self.projector(self.vision(images.flatten(0, 1)))  # [b * c, p, w]
@@ -57,4 +62,9 @@ class VLM(nn.Module):
                 masks.append(torch.ones(b, 1, dtype=torch.bool, device=obs.state.device))
             else:
                 masks.append(obs.state_mask[:, None])
-        return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1))
+        estimate = None
+        if self.estimator is not None:
+            estimate, token = self.estimator(image_tokens, image_mask, teacher)
+            tokens.append(token)
+            masks.append(torch.ones(b, 1, dtype=torch.bool, device=token.device))
+        return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1), estimate)

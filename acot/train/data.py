@@ -39,7 +39,7 @@ from acot.train.config import AugmentConfig, BatchLayout
 from acot.train.frame_cache import FrameCache
 
 # Tags separating the independent random streams drawn from one sample key.
-_AUGMENT, _NOISE, _STATE_DROP = 1, 2, 3
+_AUGMENT, _NOISE, _STATE_DROP, _TEACHER = 1, 2, 3, 4
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -232,10 +232,10 @@ class ChunkDataset(Dataset):
                 f"the dataset's actions have {table.actions.shape[1]} dims, more than model.action_dim="
                 f"{model.action_dim}; raise model.action_dim"
             )
-        if model.aux.kind == "env_state":
+        if model.aux.kind != "none":
             if table.env_state is None:
                 raise ValueError(
-                    f"model.aux.kind=env_state regresses observation.environment_state, which {root} lacks; "
+                    f"model.aux.kind={model.aux.kind} regresses observation.environment_state, which {root} lacks; "
                     "re-convert with benchmark.spec.features.env_state_keys (sim: [object_offsets]) or set model.aux.kind=none"
                 )
             if "env_state" not in normalizer.offset:
@@ -294,10 +294,14 @@ class ChunkDataset(Dataset):
             if self.state_dropout > 0:  # own stream: the augmentation draws stay those of a run without it
                 keep = np.random.default_rng([self.seed, key, _STATE_DROP]).random() >= self.state_dropout
                 sample[f"{STATE}_mask"] = torch.tensor(bool(keep))
-        if self.model.aux.kind == "env_state":
+        if self.model.aux.kind != "none":
             sample["env_state"] = self.normalizer.normalize(
                 "env_state", torch.from_numpy(self.table.env_state[index])
             )
+            forcing = self.model.aux.teacher_forcing if self.augment is not None else 0.0  # not in validation
+            if forcing > 0:
+                forced = np.random.default_rng([self.seed, key, _TEACHER]).random() < forcing
+                sample["env_state_forced"] = torch.tensor(bool(forced))
         chunks = split_window(window.float(), is_pad.bool(), self.spec.chunk)
         pad = self.model.action_dim - window.shape[-1]  # zero action dims up to the model's width
         for name in ("actions", "coarse_actions"):
@@ -343,7 +347,7 @@ class Collate:
         obs = Observation.from_batch(batch, self.model, self.tokenizer)
         out = {
             "obs": obs,
-            **{k: batch[k] for k in (*TARGET_KEYS, "env_state") if k in batch},
+            **{k: batch[k] for k in (*TARGET_KEYS, "env_state", "env_state_forced") if k in batch},
         }
         out.update(flow_draws(batch["key"].tolist(), self.seed, self.model, self.noise_draws))
         out["key"] = batch["key"]

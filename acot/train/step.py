@@ -18,7 +18,7 @@ from acot.model.policy import ACoTPolicy
 from acot.train.ema import EMA
 
 TARGETS = ("actions", "coarse_actions", "action_is_pad", "coarse_is_pad", "noise", "coarse_noise", "time")
-OPTIONAL_TARGETS = ("env_state",)  # present when the model has an auxiliary head (model.aux)
+OPTIONAL_TARGETS = ("env_state", "env_state_forced")  # with an environment-state target (model.aux)
 LOSS_KEYS = ("loss", "action_flow", "ear_flow", "aux")  # None (skipped) where the variant lacks the part
 
 
@@ -41,6 +41,7 @@ class FlowLoss(nn.Module):
             coarse_noise=targets["coarse_noise"],
             time=targets["time"],
             env_state=targets.get("env_state"),
+            env_state_forced=targets.get("env_state_forced"),
         )
 
 

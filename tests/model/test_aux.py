@@ -14,8 +14,8 @@ from tests.model.helpers import make_observation, make_targets, tiny_config
 DIM = 5
 
 
-def aux_config(variant: str = "ear_iar", weight: float = 0.5):
-    return tiny_config(variant, aux=AuxConfig(kind="env_state", dim=DIM, weight=weight))
+def aux_config(variant: str = "ear_iar", weight: float = 0.5, kind: str = "env_state"):
+    return tiny_config(variant, aux=AuxConfig(kind=kind, dim=DIM, weight=weight))
 
 
 def reference_readout(policy: ACoTPolicy, obs) -> torch.Tensor:
@@ -23,6 +23,7 @@ def reference_readout(policy: ACoTPolicy, obs) -> torch.Tensor:
     tokens of the last layer's (head-averaged) keys and values, then the MLP."""
     prefix, cache = policy.encode_prefix(obs)
     head = policy.aux
+    assert head.__class__.__name__ == "EnvStateHead"
     rows = []
     for i in range(obs.batch_size):
         valid = prefix.mask[i]
@@ -78,10 +79,11 @@ def test_the_target_trains_the_vision_tower_and_llm_but_not_inference():
     )
 
 
-def test_a_target_the_images_determine_is_learnt():
+@pytest.mark.parametrize("kind", ["env_state", "env_state_token"])
+def test_a_target_the_images_determine_is_learnt(kind):
     """Each sample's front camera is dimmed by its own factor: the head must read that factor back out."""
     torch.manual_seed(0)
-    cfg = aux_config("baseline", weight=1.0)
+    cfg = aux_config("baseline", weight=1.0, kind=kind)
     policy = ACoTPolicy(cfg)
     obs = make_observation(cfg, batch=6, mask_camera=False)
     factor = torch.linspace(0.2, 1.0, 6)
@@ -100,6 +102,65 @@ def test_a_target_the_images_determine_is_learnt():
     assert losses[-1] < 0.1 * losses[0], losses[::10]
 
 
+def test_the_estimate_token_is_regressed_and_conditions_the_actions():
+    torch.manual_seed(0)
+    cfg = aux_config("ear_iar", weight=1.0, kind="env_state_token")
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=3)
+    prefix = policy.vlm(obs)
+    plain = ACoTPolicy(dataclasses.replace(cfg, aux=AuxConfig())).vlm(obs)
+    assert prefix.estimate.shape == (3, DIM) and prefix.tokens.shape[1] == plain.tokens.shape[1] + 1
+    assert prefix.mask[:, -1].all()
+    # The estimator written out for one sample: attention of the queries over that sample's valid image tokens.
+    est = policy.vlm.estimator
+    images = torch.stack([obs.images[k] for k in cfg.image_keys], dim=1)
+    tokens = policy.vlm.projector(policy.vlm.vision(images.flatten(0, 1))).reshape(3, -1, cfg.llm.width)
+    valid = torch.stack([obs.image_masks[k] for k in cfg.image_keys], 1).repeat_interleave(
+        tokens.shape[1] // len(cfg.image_keys), 1
+    )
+    i, h = 0, est.num_heads  # sample 0 has its wrist camera masked
+    k, v = est.k_proj(tokens[i][valid[i]]), est.v_proj(tokens[i][valid[i]])
+    split = lambda x: x.unflatten(-1, (h, -1)).transpose(0, 1)  # noqa: E731  [h, m, w / h]
+    attn = torch.softmax(split(est.queries) @ split(k).transpose(1, 2) / (cfg.llm.width // h) ** 0.5, -1)
+    want = est.readout((attn @ split(v)).transpose(0, 1).flatten())
+    torch.testing.assert_close(prefix.estimate[0], want, rtol=1e-4, atol=1e-5)
+    # The loss regresses that estimate; and the actions depend on it (through the token).
+    actions, coarse = make_targets(cfg, batch=3)
+    env_state = torch.randn(3, DIM)
+    out = policy.compute_loss(obs, actions, coarse, env_state=env_state)
+    torch.testing.assert_close(out["aux_per_sample"], (prefix.estimate - env_state).pow(2).mean(-1))
+    noise = torch.randn(3, cfg.action_horizon, cfg.action_dim)
+    before = policy.sample_actions(obs, 2, 2, noise=noise)["actions"]
+    with torch.no_grad():
+        est.token_proj.bias.add_(1.0)
+    assert not torch.allclose(before, policy.sample_actions(obs, 2, 2, noise=noise)["actions"])
+    assert "aux" in policy.components()
+
+
+def test_teacher_forcing_puts_the_true_state_in_the_forced_samples_tokens():
+    torch.manual_seed(0)
+    cfg = tiny_config("ear_iar", aux=AuxConfig(kind="env_state_token", dim=DIM, teacher_forcing=0.5))
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=3)
+    truth, forced = torch.randn(3, DIM), torch.tensor([True, False, True])
+    free = policy.vlm(obs)
+    taught = policy.vlm(obs, (truth, forced))
+    proj = policy.vlm.estimator.token_proj
+    # The estimate (what the loss regresses) is the same either way; only the forced samples' tokens change.
+    torch.testing.assert_close(taught.estimate, free.estimate)
+    torch.testing.assert_close(taught.tokens[forced, -1], proj(truth[forced]))
+    torch.testing.assert_close(taught.tokens[~forced, -1], free.tokens[~forced, -1])
+    torch.testing.assert_close(taught.tokens[:, :-1], free.tokens[:, :-1])
+    # compute_loss routes the mask: the forced samples' action loss differs from the free run's, the others' not.
+    actions, coarse = make_targets(cfg, batch=3)
+    common = dict(noise=torch.randn(3, *actions.shape[1:]), time=torch.rand(3), env_state=truth)
+    common["coarse_noise"] = torch.randn(3, *coarse.shape[1:])
+    a = policy.compute_loss(obs, actions, coarse, **common)["action_flow_per_sample"]
+    b = policy.compute_loss(obs, actions, coarse, env_state_forced=forced, **common)["action_flow_per_sample"]
+    torch.testing.assert_close(a[~forced], b[~forced])
+    assert not torch.allclose(a[forced], b[forced])
+
+
 def test_errors_name_the_fix():
     with pytest.raises(ValueError, match="aux.dim"):
         AuxConfig(kind="env_state")
@@ -107,6 +168,10 @@ def test_errors_name_the_fix():
         AuxConfig(kind="object_pose")
     with pytest.raises(ValueError, match="aux.kind=none"):
         AuxConfig(kind="env_state", dim=3, weight=0.0)
+    with pytest.raises(ValueError, match="needs aux.kind=env_state_token"):
+        AuxConfig(kind="env_state", dim=3, teacher_forcing=0.5)
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        AuxConfig(kind="env_state_token", dim=3, teacher_forcing=1.0)
     cfg = aux_config()
     policy = ACoTPolicy(cfg)
     obs = make_observation(cfg, batch=2)

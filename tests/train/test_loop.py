@@ -37,9 +37,15 @@ def test_fault_then_rerun_resumes_to_the_uninterrupted_result(tmp_path, make_job
     assert again["steps_this_attempt"] == 0 and again["step"] == 6
 
 
-def test_auxiliary_environment_state_target_trains_and_is_reported(tmp_path, spec):
-    """model.aux=env_state end to end: dataset column -> statistics -> normalised target -> loss -> metrics;
-    and a dataset without the column is refused with the fix."""
+@pytest.mark.parametrize(
+    "aux_cfg",
+    [{"kind": "env_state"}, {"kind": "env_state_token", "teacher_forcing": 0.5}],
+    ids=lambda a: a["kind"],
+)
+def test_auxiliary_environment_state_target_trains_and_is_reported(tmp_path, spec, aux_cfg):
+    """model.aux end to end: dataset column -> statistics -> normalised target -> loss -> metrics; teacher
+    forcing draws its keyed share of the training samples and none of the validation ones; and a dataset
+    without the column is refused with the fix."""
     import dataclasses
 
     from acot.configs import from_dict
@@ -55,7 +61,7 @@ def test_auxiliary_environment_state_target_trains_and_is_reported(tmp_path, spe
     root = make_lerobot_dataset(tmp_path / "data", env_spec, num_episodes=4, length=30)
     save_stats(compute_stats(lerobot_episode_source(root, env_spec.chunk)), tmp_path / "stats.json")
     stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
-    model = dataclasses.replace(model_config_from_dict(MODEL), aux=AuxConfig(kind="env_state", dim=3))
+    model = dataclasses.replace(model_config_from_dict(MODEL), aux=AuxConfig(dim=3, **aux_cfg))
     job = TrainJob(
         train_config(steps=30, log_every=10, eval_every=30, optim={"lr": 1e-3, "warmup_steps": 3}),
         model,
@@ -70,6 +76,24 @@ def test_auxiliary_environment_state_target_trains_and_is_reported(tmp_path, spe
     assert result["step"] == 30 and len(aux) == 3 and result["aux"] == aux[-1]
     assert aux[-1] < 0.9 * aux[0]  # it is being fitted (test_aux.py checks it can be learnt outright)
     assert "val/aux" in history
+    if aux_cfg.get("teacher_forcing"):
+        from acot.data.normalize import Normalizer
+        from acot.train import data as D
+        from acot.train.config import AugmentConfig
+
+        table = D.EpisodeTable.load(root)
+        common = dict(frame_cache=None, seed=0)
+        train_set = D.ChunkDataset(
+            root, env_spec, model, Normalizer.from_stats(stats), table, augment=AugmentConfig(), **common
+        )
+        val_set = D.ChunkDataset(
+            root, env_spec, model, Normalizer.from_stats(stats), table, augment=None, **common
+        )
+        forced = [bool(train_set[(5, k)]["env_state_forced"]) for k in range(60)]
+        assert 15 < sum(forced) < 45 and forced == [
+            bool(train_set[(5, k)]["env_state_forced"]) for k in range(60)
+        ]
+        assert "env_state_forced" not in val_set[(5, 0)]
 
     plain_spec = from_dict(DatasetSpec, SPEC)
     assert isinstance(plain_spec.features, FeatureMap) and not plain_spec.features.env_state_keys
