@@ -89,6 +89,7 @@ stages:
       - acot/data/normalize.py
       - acot/data/lerobot_files.py
       - pipelines/train.py
+      - pipelines/common.py  # model_config: the benchmark's model section under the preset's
       - configs/model
       - configs/train
       - configs/benchmark

@@ -38,18 +38,30 @@ def required_path(cfg: DictConfig, key: str, *, exists: bool = False, example: s
     return path
 
 
+def _merged(base: dict, top: dict) -> dict:
+    """``top`` over ``base``, nested sections merged key by key."""
+    out = dict(base)
+    for key, value in top.items():
+        out[key] = (
+            _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        )
+    return out
+
+
 def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     """The model config with its data-facing fields taken from the benchmark, the single source of truth.
 
     Presets describe network sizes; action dim, horizons (H, H_ref) and the state input come from the
     benchmark's DatasetSpec (and the state width from its statistics). An explicit `model.<field>=` override
     that disagrees with the benchmark is an error rather than a silent mismatch between data and model.
+    A benchmark's own `model:` section (e.g. `sim`'s environment-state target) sits under the preset's and the
+    command line's `model.*` values, so `+model.aux.kind=none` still turns it off.
     The cameras default to the benchmark's (a third camera is not silently dropped); `model.image_keys=`
     may still pick a subset.
     """
     from acot.model.config import model_config_from_dict
 
-    node = plain(cfg.model)
+    node = _merged(plain(cfg.benchmark.get("model")) or {}, plain(cfg.model))
     derived = {
         "action_dim": spec.action_space.dim,
         "action_horizon": spec.chunk.action_horizon,

@@ -87,4 +87,11 @@ def test_auxiliary_target_width_comes_from_the_benchmark():
     libero = compose(["benchmark=libero", "+model.aux.kind=env_state"])
     with pytest.raises(ValueError, match="model.aux.kind=none"):
         model_config(libero, dataset_spec(libero), None)
-    assert model_config(compose([]), dataset_spec(cfg), 9).aux.kind == "none"
+    # sim's own model section turns the target (and keypoint tokens) on; the command line still wins over it
+    default = model_config(compose([]), dataset_spec(cfg), 9)
+    assert (default.aux.kind, default.aux.dim, default.vision.keypoints) == ("env_state", 6, 16)
+    assert default.vision.patch_size == 16  # merged into the preset's vision section, not replacing it
+    off = model_config(compose(["+model.aux.kind=none", "+model.vision.keypoints=0"]), dataset_spec(cfg), 9)
+    assert (off.aux.kind, off.vision.keypoints) == ("none", 0)
+    plain_libero = compose(["benchmark=libero"])
+    assert model_config(plain_libero, dataset_spec(plain_libero), None).aux.kind == "none"

@@ -15,3 +15,10 @@ spec:
     image_fix: none     # acot.sim renders upright already
 sim:
   tasks: [lift, stack, pick_place_can]
+# The embedded recipe's model settings for this data, under the preset's and the command line's model.*
+# (pipelines/common.model_config): regress the object offsets from the prefix (acot/model/aux.py), read by
+# spatial-softmax keypoint tokens (acot/model/siglip.py). Suite 42.2% against 24.4% without (README);
+# `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model.
+model:
+  aux: {kind: env_state}
+  vision: {keypoints: 16}

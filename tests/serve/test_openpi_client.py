@@ -56,18 +56,31 @@ def _python312() -> Path | None:
     return candidate if candidate.exists() else None
 
 
+def _uv(python: Path | None) -> list[str] | None:
+    """uv on PATH, else the one scripts/env.sh installs into Python 3.12 (`python -m uv`)."""
+    if shutil.which("uv"):
+        return [shutil.which("uv")]
+    if (
+        python is not None
+        and subprocess.run([str(python), "-m", "uv", "--version"], capture_output=True).returncode == 0
+    ):
+        return [str(python), "-m", "uv"]
+    return None
+
+
 @pytest.fixture(scope="session")
 def client_python() -> Path:
-    uv, python = shutil.which("uv"), _python312()
+    python = _python312()
+    uv = _uv(python)
     if uv is None or python is None:
         pytest.skip("needs uv and pyenv's Python 3.12.1 to build the openpi-client venv")
     venv = Path(tempfile.gettempdir()) / "acot-test-venvs" / OPENPI_CLIENT.replace("==", "-")
     if not (venv / ".complete").exists():
         shutil.rmtree(venv, ignore_errors=True)
         env = {**os.environ, "UV_PYTHON_DOWNLOADS": "never"}
-        subprocess.run([uv, "venv", "-q", "--python", str(python), str(venv)], check=True, env=env)
+        subprocess.run([*uv, "venv", "-q", "--python", str(python), str(venv)], check=True, env=env)
         subprocess.run(
-            [uv, "pip", "install", "-q", "--python", str(venv / "bin" / "python"), *CLIENT_PACKAGES],
+            [*uv, "pip", "install", "-q", "--python", str(venv / "bin" / "python"), *CLIENT_PACKAGES],
             check=True,
             env=env,
             timeout=300,
