@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from acot.data.normalize import Normalizer
@@ -13,16 +14,21 @@ from acot.train.evaluate import evaluate
 from tests.train.conftest import MODEL, train_config
 
 
-def test_camera_reliance_is_zero_exactly_when_images_cannot_reach_the_actions(dataset, spec):
+@pytest.fixture()
+def parts(dataset, spec):
+    """(validation samples of the tiny dataset, their collate, the normaliser, a fresh tiny policy)."""
     root, stats = dataset
     model = model_config_from_dict(MODEL)
     norm = Normalizer.from_stats(load_stats(stats))
     table = D.EpisodeTable.load(root)
     ds = D.ChunkDataset(root, spec, model, norm, table, frame_cache=None, augment=None, seed=0)
-    collate = D.Collate(model, seed=1, noise_draws=1)
-    batches = [collate([ds[(f, i)] for i, f in enumerate(frames)]) for frames in ([0, 35, 70, 105], [15, 50])]
     torch.manual_seed(0)
-    policy = ACoTPolicy(model).eval()
+    return ds, D.Collate(model, seed=1, noise_draws=1), norm, ACoTPolicy(model).eval()
+
+
+def test_camera_reliance_is_zero_exactly_when_images_cannot_reach_the_actions(parts, spec):
+    ds, collate, norm, policy = parts
+    batches = [collate([ds[(f, i)] for i, f in enumerate(frames)]) for frames in ([0, 35, 70, 105], [15, 50])]
     cfg = train_config()
 
     metrics = evaluate(policy, batches, spec, norm, cfg, None)
@@ -36,17 +42,9 @@ def test_camera_reliance_is_zero_exactly_when_images_cannot_reach_the_actions(da
     assert blind["val/action_flow"] > 0
 
 
-def test_camera_reliance_uses_the_partner_images_when_given(dataset, spec):
-    root, stats = dataset
-    model = model_config_from_dict(MODEL)
-    norm = Normalizer.from_stats(load_stats(stats))
-    table = D.EpisodeTable.load(root)
-    ds = D.ChunkDataset(root, spec, model, norm, table, frame_cache=None, augment=None, seed=0)
-    collate = D.Collate(model, seed=1, noise_draws=1)
-    frames = [0, 35, 70]
-    batch = collate([ds[(f, i)] for i, f in enumerate(frames)])
-    torch.manual_seed(0)
-    policy = ACoTPolicy(model).eval()
+def test_camera_reliance_uses_the_partner_images_when_given(parts, spec):
+    ds, collate, norm, policy = parts
+    batch = collate([ds[(f, i)] for i, f in enumerate([0, 35, 70])])
     cfg = train_config()
     own = evaluate(policy, [{**batch, "partner_obs": batch["obs"]}], spec, norm, cfg, None)
     assert own["val/camera_reliance"] == 0.0  # lending a frame its own images changes nothing
