@@ -38,16 +38,6 @@ def required_path(cfg: DictConfig, key: str, *, exists: bool = False, example: s
     return path
 
 
-def _merged(base: dict, top: dict) -> dict:
-    """``top`` over ``base``, nested sections merged key by key."""
-    out = dict(base)
-    for key, value in top.items():
-        out[key] = (
-            _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-        )
-    return out
-
-
 def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     """The model config with its data-facing fields taken from the benchmark, the single source of truth.
 
@@ -61,7 +51,7 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     """
     from acot.model.config import model_config_from_dict
 
-    node = _merged(plain(cfg.benchmark.get("model")) or {}, plain(cfg.model))
+    node = plain(OmegaConf.merge(plain(cfg.benchmark.get("model")) or {}, plain(cfg.model)))
     derived = {
         "action_dim": spec.action_space.dim,
         "action_horizon": spec.chunk.action_horizon,

@@ -19,9 +19,12 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from acot.configs import from_dict
+from acot.data import lerobot_files
+from acot.data.spec import ENV_STATE
 from acot.data.stats import load_stats
 from acot.jsonio import write_json
 from acot.train.config import RayConfig, TrackingConfig, TrainConfig
+from acot.train.data import check_env_state
 from acot.train.loop import TrainJob
 from pipelines.common import (
     PROJECT_ROOT,
@@ -45,21 +48,6 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _check_env_state(dataset: Path, stats: dict, kind: str, benchmark: str) -> None:
-    """model.aux needs observation.environment_state in the dataset and its statistics: say so before Ray."""
-    from acot.data import lerobot_files
-    from acot.data.spec import ENV_STATE
-
-    fix = (
-        f"re-collect/convert it with benchmark {benchmark}'s spec.features.env_state_keys (sim: object_offsets) "
-        "and recompute the stats, or train the plain model with +model.aux.kind=none"
-    )
-    if ENV_STATE not in lerobot_files.load_info(dataset).get("features", {}):
-        raise ValueError(f"model.aux.kind={kind} regresses {ENV_STATE}, which {dataset} lacks: {fix}")
-    if "env_state" not in stats:
-        raise ValueError(f"model.aux.kind={kind}: the statistics have no env_state entry: {fix}")
-
-
 def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
     """Typed configs from the composed Hydra config (every user error surfaces here, before Ray starts)."""
     spec = dataset_spec(cfg)
@@ -77,8 +65,10 @@ def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
         log.warning(
             "benchmark %s provides state but model.state_mode=none: the policy will ignore it", spec.name
         )
-    if model.aux.kind != "none":
-        _check_env_state(dataset, loaded, model.aux.kind, spec.name)
+    if model.aux.kind != "none":  # fail here, not inside the Ray workers
+        feature = lerobot_files.load_info(dataset).get("features", {}).get(ENV_STATE)
+        env_dim = None if feature is None else int(feature["shape"][0])
+        check_env_state(model, dataset, env_dim, "env_state" in loaded)
     norm_stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in loaded.items()}
     job = TrainJob(train, model, spec, dataset, norm_stats, output, ray_cfg.parallel, tracking.tracking_uri)
     return job, ray_cfg, tracking

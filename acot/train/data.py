@@ -199,6 +199,29 @@ def augment_image(
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def check_env_state(model: ModelConfig, root: Path, env_dim: int | None, in_stats: bool) -> None:
+    """model.aux needs observation.environment_state (``env_dim`` wide, None when absent) in the dataset at
+    ``root`` and in its statistics. Called by ChunkDataset and, before Ray starts, by `acot train`."""
+    if model.aux.kind == "none":
+        return
+    if env_dim is None:
+        raise ValueError(
+            f"model.aux.kind={model.aux.kind} regresses observation.environment_state, which {root} lacks: "
+            "re-collect/convert it with the benchmark's spec.features.env_state_keys (sim: [object_offsets]) "
+            "and recompute the stats, or train the plain model with +model.aux.kind=none"
+        )
+    if not in_stats:
+        raise ValueError(
+            "the normalisation statistics have no env_state entry; recompute them with `acot stats` on "
+            f"{root} (it includes observation.environment_state when the dataset has it)"
+        )
+    if env_dim != model.aux.dim:
+        raise ValueError(
+            f"observation.environment_state of {root} has {env_dim} dims but "
+            f"model.aux.dim={model.aux.dim}; set model.aux.dim={env_dim}"
+        )
+
+
 class ChunkDataset(Dataset):
     """Item ``(frame, key)`` -> one normalised training sample (images float [3, h, w] in [0, 1])."""
 
@@ -232,22 +255,8 @@ class ChunkDataset(Dataset):
                 f"the dataset's actions have {table.actions.shape[1]} dims, more than model.action_dim="
                 f"{model.action_dim}; raise model.action_dim"
             )
-        if model.aux.kind != "none":
-            if table.env_state is None:
-                raise ValueError(
-                    f"model.aux.kind={model.aux.kind} regresses observation.environment_state, which {root} lacks; "
-                    "re-convert with benchmark.spec.features.env_state_keys (sim: [object_offsets]) or set model.aux.kind=none"
-                )
-            if "env_state" not in normalizer.offset:
-                raise ValueError(
-                    "the normalisation statistics have no env_state entry; recompute them with `acot stats` on "
-                    f"{root} (it includes observation.environment_state when the dataset has it)"
-                )
-            if table.env_state.shape[1] != model.aux.dim:
-                raise ValueError(
-                    f"observation.environment_state of {root} has {table.env_state.shape[1]} dims but "
-                    f"model.aux.dim={model.aux.dim}; set model.aux.dim={table.env_state.shape[1]}"
-                )
+        env_dim = None if table.env_state is None else table.env_state.shape[1]
+        check_env_state(model, root, env_dim, "env_state" in normalizer.offset)
         self.root, self.spec, self.model, self.normalizer = Path(root), spec, model, normalizer
         self.table, self.cache, self.augment, self.seed = table, frame_cache, augment, seed
         self.state_dropout = state_dropout
