@@ -11,7 +11,7 @@ convert:
 model:
   preset: small
 train:
-  steps: 3000
+  steps: 2300
   global_batch_size: 32
   seed: 0
   optim:

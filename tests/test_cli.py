@@ -90,6 +90,7 @@ def test_auxiliary_target_width_comes_from_the_benchmark():
     # sim's own model section turns the target (and keypoint tokens) on; the command line still wins over it
     default = model_config(compose([]), dataset_spec(cfg), 9)
     assert (default.aux.kind, default.aux.dim, default.vision.keypoints) == ("env_state", 6, 16)
+    assert (default.vision.keypoint_channels, default.vision.keypoint_readout) == (16, "tokens")
     assert default.vision.patch_size == 16  # merged into the preset's vision section, not replacing it
     off = model_config(compose(["+model.aux.kind=none", "+model.vision.keypoints=0"]), dataset_spec(cfg), 9)
     assert (off.aux.kind, off.vision.keypoints) == ("none", 0)

@@ -17,6 +17,7 @@ from typing import Any
 VARIANTS = ("baseline", "ear", "iar", "ear_iar")
 STATE_MODES = ("none", "discrete", "continuous")
 VISION_STEMS = ("patch", "conv")
+KEYPOINT_READOUTS = ("tokens", "summary")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
@@ -97,9 +98,16 @@ class VisionConfig:
     # full-resolution conv net's heatmaps reduced to expected image coordinates (Levine et al. 2016), so a
     # tower trained from scratch gets object positions at sub-patch precision from the first steps.
     keypoints: int = 0
+    # Width of the keypoint conv net. Its two 3x3 layers run at half resolution, so their cost grows with its
+    # square: forward + backward for 32 images of 64 px on one busy core, ~25 ms at 16, ~65-85 ms at 32.
+    keypoint_channels: int = 32
+    # How the keypoints enter the tower (acot/model/siglip.py): `tokens`, one per keypoint (K per camera);
+    # `summary`, one token per camera embedding all 2K coordinates.
+    keypoint_readout: str = "tokens"
 
     def __post_init__(self) -> None:
         _check_choice("vision.stem", self.stem, VISION_STEMS)
+        _check_choice("vision.keypoint_readout", self.keypoint_readout, KEYPOINT_READOUTS)
         if self.keypoints < 0:
             raise ValueError(
                 f"vision.keypoints={self.keypoints}: use 0 (no keypoint tokens) or a count such as 16"
@@ -117,6 +125,7 @@ class VisionConfig:
             mlp_dim=self.mlp_dim,
             num_heads=self.num_heads,
             stem_channels=self.stem_channels,
+            keypoint_channels=self.keypoint_channels,
         )
         if self.width % self.num_heads:
             raise ValueError(
@@ -301,7 +310,11 @@ class ModelConfig:
     @property
     def image_tokens(self) -> int:
         """Tokens per camera: the stem's grid plus the keypoint tokens."""
-        return (self.image_size // self.vision.patch_size) ** 2 + self.vision.keypoints
+        vision = self.vision
+        keypoint_tokens = (
+            vision.keypoints if vision.keypoint_readout == "tokens" else min(vision.keypoints, 1)
+        )
+        return (self.image_size // vision.patch_size) ** 2 + keypoint_tokens
 
     def __post_init__(self) -> None:
         _check_choice("variant", self.variant, VARIANTS)

@@ -87,33 +87,69 @@ class ConvStem(nn.Module):
         return self.layers(images)
 
 
-class KeypointTokens(nn.Module):
-    """[b, 3, S, S] -> [b, K, width]: K spatial-softmax keypoints (Levine et al. 2016, "End-to-end training
-    of deep visuomotor policies"), each embedded from its expected (y, x) in [-1, 1] plus a learned identity.
+class SpatialKeypoints(nn.Module):
+    """[b, 3, S, S] -> [b, K, 2]: K spatial-softmax keypoints (Levine et al. 2016, "End-to-end training of
+    deep visuomotor policies"), the expected (y, x) in [-1, 1] of each of K heatmaps.
 
-    Two 3x3 convolutions at half resolution give K heatmaps; a softmax over each map (with a learned
-    temperature) weights the pixel coordinates. The coordinates are a smooth, sub-pixel function of where a
-    feature is, which a patch token (one vector per 16 px square) has to learn to encode from data.
+    Two 3x3 convolutions at half resolution (`keypoint_channels` wide) give the heatmaps; a softmax over each
+    map (with a learned temperature) weights the pixel coordinates. The coordinates are a smooth, sub-pixel
+    function of where a feature is, which a patch token (one vector per 16 px square) has to learn to encode
+    from data. Subclasses embed them as tokens (`VisionConfig.keypoint_readout`).
     """
 
-    def __init__(self, cfg: VisionConfig, channels: int = 32):
+    def __init__(self, cfg: VisionConfig):
         super().__init__()
+        channels = cfg.keypoint_channels
         self.features = nn.Sequential(
             nn.Conv2d(3, channels, 3, stride=2, padding=1),
-            nn.GroupNorm(8, channels),
+            nn.GroupNorm(math.gcd(8, channels), channels),
             nn.GELU(),
             nn.Conv2d(channels, channels, 3, padding=1),
-            nn.GroupNorm(8, channels),
+            nn.GroupNorm(math.gcd(8, channels), channels),
             nn.GELU(),
             nn.Conv2d(channels, cfg.keypoints, 1),
         )
         self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def coordinates(self, images: Tensor) -> Tensor:  # -> [b, K, 2] (y, x)
+        return spatial_soft_argmax(self.features(images), self.log_temperature.exp())
+
+
+class KeypointTokens(SpatialKeypoints):
+    """`tokens`: [b, 3, S, S] -> [b, K, width], each keypoint embedded from its (y, x) plus a learned
+    identity. K tokens per camera double a `small` camera's tokens (16 patches)."""
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__(cfg)
         self.coord_embedding = nn.Linear(2, cfg.width)
         self.identity_embedding = nn.Embedding(cfg.keypoints, cfg.width)
 
     def forward(self, images: Tensor) -> Tensor:
-        coords = spatial_soft_argmax(self.features(images), self.log_temperature.exp())  # [b, K, 2]
-        return self.coord_embedding(coords.to(images.dtype)) + self.identity_embedding.weight
+        coords = self.coordinates(images).to(images.dtype)
+        return self.coord_embedding(coords) + self.identity_embedding.weight
+
+
+class KeypointSummary(SpatialKeypoints):
+    """`summary`: [b, 3, S, S] -> [b, 1, width], all 2K coordinates embedded by an MLP into one token per
+    camera (the flat spatial-softmax feature of robomimic and diffusion_policy, as a token).
+
+    Cheaper than `tokens` (the `sim` recipe trained in 23 min instead of 31.5 on the same day) but it lost
+    closed-loop success there, 26.7% against 54.4% (README), with a lower held-out position error: the
+    action expert reads positions better from one token per keypoint.
+    """
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__(cfg)
+        self.embedding = nn.Sequential(
+            nn.Linear(2 * cfg.keypoints, cfg.width), nn.GELU(), nn.Linear(cfg.width, cfg.width)
+        )
+
+    def forward(self, images: Tensor) -> Tensor:
+        coords = self.coordinates(images).to(images.dtype)  # [b, K, 2]
+        return self.embedding(coords.flatten(1))[:, None, :]
+
+
+KEYPOINT_READOUTS: dict[str, type[SpatialKeypoints]] = {"tokens": KeypointTokens, "summary": KeypointSummary}
 
 
 def spatial_soft_argmax(heat: Tensor, temperature: Tensor | float = 1.0) -> Tensor:
@@ -134,7 +170,7 @@ def build_stem(cfg: VisionConfig) -> nn.Module:
 
 
 class SigLIP(nn.Module):
-    """images [b, 3, S, S] in [-1, 1] -> features [b, (S / patch)^2 + keypoints, width]."""
+    """images [b, 3, S, S] in [-1, 1] -> features [b, (S / patch)^2 + keypoint tokens, width]."""
 
     def __init__(self, cfg: VisionConfig, image_size: int):
         super().__init__()
@@ -142,8 +178,8 @@ class SigLIP(nn.Module):
         num_patches = (image_size // cfg.patch_size) ** 2
         self.patch_embedding = build_stem(cfg)  # [b, 3, S, S] -> [b, width, S / patch, S / patch]
         self.position_embedding = nn.Embedding(num_patches, cfg.width)
-        # [b, K, width] extra tokens per camera; None: SigLIP's layout
-        self.keypoints = KeypointTokens(cfg) if cfg.keypoints else None
+        # [b, K or 1, width] extra tokens per camera (vision.keypoint_readout); None: SigLIP's layout
+        self.keypoints = KEYPOINT_READOUTS[cfg.keypoint_readout](cfg) if cfg.keypoints else None
         self.layers = nn.ModuleList(SigLIPLayer(cfg) for _ in range(cfg.depth))
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=_LN_EPS)
 
@@ -156,7 +192,7 @@ class SigLIP(nn.Module):
         x = self.patch_embedding(images).flatten(2).transpose(1, 2)  # [b, p, w]
         x = x + self.position_embedding.weight
         if self.keypoints is not None:
-            x = torch.cat([x, self.keypoints(images)], dim=1)  # [b, p + K, w]
+            x = torch.cat([x, self.keypoints(images)], dim=1)  # [b, p + K (or 1), w]
         for layer in self.layers:
             x = layer(x)
         return self.post_layernorm(x)

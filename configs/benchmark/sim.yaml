@@ -17,8 +17,8 @@ sim:
   tasks: [lift, stack, pick_place_can]
 # The embedded recipe's model settings for this data, under the preset's and the command line's model.*
 # (pipelines/common.model_config): regress the object offsets from the prefix (acot/model/aux.py), read by
-# spatial-softmax keypoint tokens (acot/model/siglip.py). Suite 42.2% against 24.4% without (README);
-# `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model.
+# spatial-softmax keypoint tokens from a 16-channel conv net (acot/model/siglip.py). Suite 54.4% against
+# 24.4% without (README); `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model.
 model:
   aux: {kind: env_state}
-  vision: {keypoints: 16}
+  vision: {keypoints: 16, keypoint_channels: 16}

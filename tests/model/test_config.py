@@ -120,3 +120,7 @@ def test_vision_stem_choices_are_validated():
         VisionConfig(keypoints=-1)
     with pytest.raises(ValueError, match="stem_channels must be a positive integer"):
         VisionConfig(stem="conv", patch_size=16, stem_channels=0)
+    with pytest.raises(ValueError, match="Did you mean 'summary'"):
+        VisionConfig(keypoints=16, keypoint_readout="sumary")
+    with pytest.raises(ValueError, match="keypoint_channels must be a positive integer"):
+        VisionConfig(keypoints=16, keypoint_channels=0)

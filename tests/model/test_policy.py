@@ -6,6 +6,7 @@ import dataclasses
 
 import pytest
 import torch
+from torch import nn
 
 from acot.model.policy import ACoTPolicy
 from acot.model.siglip import spatial_soft_argmax
@@ -188,6 +189,31 @@ def test_spatial_soft_argmax_matches_a_loop_reference():
     torch.testing.assert_close(spatial_soft_argmax(peak)[0, 0], torch.tensor([1.0, -2 / 3]))
 
 
+def test_keypoint_summary_is_one_token_per_camera_that_moves_with_the_keypoints():
+    """`keypoint_readout=summary`: all K coordinates in one token per camera, trained through the same
+    heatmaps; the token changes when (only) the keypoint coordinates do."""
+    torch.manual_seed(0)
+    base = tiny_config("ear_iar")
+    vision = dataclasses.replace(base.vision, keypoints=4, keypoint_readout="summary")
+    cfg = dataclasses.replace(base, vision=vision)
+    assert cfg.image_tokens == base.image_tokens + 1
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=2)
+    assert policy.vlm(obs).tokens.shape[1] == ACoTPolicy(base).vlm(obs).tokens.shape[1] + len(cfg.image_keys)
+    actions, coarse = make_targets(cfg, batch=2)
+    policy.compute_loss(obs, actions, coarse)["loss"].backward()
+    summary = policy.vlm.vision.keypoints
+    assert summary.features[0].weight.grad.abs().sum() > 0 and summary.log_temperature.grad != 0
+
+    images = torch.rand(2, 3, cfg.image_size, cfg.image_size) * 2 - 1
+    coords = summary.coordinates(images)  # [2, 4, 2]
+    with torch.no_grad():
+        token = summary(images)  # [2, 1, w]
+        expected = summary.embedding(coords.flatten(1))[:, None, :]
+    torch.testing.assert_close(token, expected)
+    assert not torch.allclose(token[0], token[1])
+
+
 def test_keypoint_tokens_follow_the_object_and_extend_each_cameras_tokens():
     """K extra tokens per camera; their coordinates move with a bright square, which patch tokens only
     encode through learned weights."""
@@ -203,6 +229,9 @@ def test_keypoint_tokens_follow_the_object_and_extend_each_cameras_tokens():
     policy.compute_loss(obs, actions, coarse)["loss"].backward()
     keypoints = policy.vlm.vision.keypoints
     assert keypoints.features[0].weight.grad.abs().sum() > 0 and keypoints.log_temperature.grad != 0
+    narrow = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, keypoint_channels=16))
+    convs = [c for c in ACoTPolicy(narrow).vlm.vision.keypoints.features if isinstance(c, nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [16, 16, 4]
 
     with torch.no_grad():  # a feature map that is the image's brightness: keypoint = brightest spot
         for conv in (keypoints.features[0], keypoints.features[3], keypoints.features[6]):
