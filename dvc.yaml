@@ -5,7 +5,8 @@ stages:
   collect:
     cmd: >-
       acot collect benchmark=${benchmark} collect.episodes_per_task=${collect.episodes_per_task}
-      collect.seed=${collect.seed} collect.grasp_yaw=${collect.grasp_yaw} collect.workers=${collect.workers}
+      collect.seed=${collect.seed} collect.grasp_yaw=${collect.grasp_yaw} collect.miss_fraction=${collect.miss_fraction}
+      collect.workers=${collect.workers}
       output=data/raw/${benchmark} report=metrics/collect.json
     deps:
       - acot/sim

@@ -5,6 +5,7 @@ collect:
   episodes_per_task: 50
   seed: 0
   grasp_yaw: keep
+  miss_fraction: 0.3
   workers: 2
 convert:
   workers: 2

@@ -22,6 +22,8 @@ collect:
   workers: 2
   noise_scale: 0.1      # DART: std of the noise added to the executed (not the recorded) action
   grasp_yaw: keep       # keep the gripper's yaw for a grasp, or align it with the cube (acot/sim/experts.py)
+  miss_fraction: 0.3    # episodes whose first grasp misses on purpose, so the demo shows the recovery (README)
+  miss_distance: [0.025, 0.045]   # metres beside the object those grasps close (acot/sim/experts.py MissedGrasp)
 
 convert:
   workers: 2

@@ -16,6 +16,12 @@ initial scene) and `noise_seed`.
 DART: the executed action is the expert's plus Gaussian noise on the six arm dimensions
 (the gripper command is left clean: a flipped gripper drops the object rather than
 teaching a recovery); the recorded action is the clean one.
+
+Missed grasps (`miss_fraction`): in that fraction of the episodes, chosen by seed, a decoy makes the
+first grasp `miss_distance` metres off the object in a random lateral direction and the expert takes
+over after it closed on nothing (acot.sim.experts.MissedGrasp); the expert's actions are recorded
+throughout, so those demos show a policy what to do after a miss. Each such demo stores its
+`miss_offset`.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from tqdm import tqdm
 
 from acot.data.raw_hdf5 import DemoWriter
 from acot.sim.env import SimEnv, env_args
-from acot.sim.experts import grasp_yaw_strategy, make_expert
+from acot.sim.experts import MissedGrasp, grasp_yaw_strategy, make_expert
 from acot.sim.render import RenderProfile
 from acot.sim.tasks import get_task
 
@@ -53,6 +59,9 @@ class CollectConfig:
         noise_scale: std of the DART noise on the executed arm action, in action units.
         grasp_yaw: how the experts turn the gripper before a grasp (acot.sim.experts.GRASP_YAWS): `keep`
             its yaw, or `align` the fingers with a cube's faces.
+        miss_fraction: fraction of the episodes whose first grasp is made off the object on purpose, so
+            the demo shows the recovery (0: none).
+        miss_distance: (min, max) lateral distance in metres of those missed grasps from the object.
         workers: Ray actors (one env and one CPU each).
         render: camera size and renderer settings, as evaluation will use them.
     """
@@ -62,6 +71,8 @@ class CollectConfig:
     seed: int = 0
     noise_scale: float = 0.1
     grasp_yaw: str = "keep"
+    miss_fraction: float = 0.0
+    miss_distance: tuple[float, float] = (0.025, 0.045)
     workers: int = 2
     render: RenderProfile = field(default_factory=RenderProfile)
 
@@ -86,6 +97,15 @@ class CollectConfig:
         if self.seed < 0:
             raise ValueError(f"CollectConfig.seed={self.seed}: must be >= 0")
         grasp_yaw_strategy(self.grasp_yaw)  # raises on an unknown name, listing the known ones
+        if not 0.0 <= self.miss_fraction <= 1.0:
+            raise ValueError(f"CollectConfig.miss_fraction={self.miss_fraction}: use a fraction in [0, 1]")
+        object.__setattr__(self, "miss_distance", tuple(float(d) for d in self.miss_distance))
+        distance = self.miss_distance
+        if len(distance) != 2 or not 0.0 < distance[0] <= distance[1] <= 0.2:
+            raise ValueError(
+                f"CollectConfig.miss_distance={list(self.miss_distance)}: give [min, max] metres with "
+                "0 < min <= max <= 0.2, e.g. [0.025, 0.045] (a 4 cm cube is missed from ~2.5 cm)"
+            )
         if isinstance(self.render, Mapping):
             object.__setattr__(self, "render", RenderProfile(**self.render))
 
@@ -102,6 +122,7 @@ class EpisodeJob:
     noise_seed: int
     noise_scale: float
     grasp_yaw: str = "keep"
+    miss_offset: tuple[float, float, float] | None = None  # [3] metres: the decoy's error (MissedGrasp)
 
 
 @dataclass
@@ -124,26 +145,42 @@ def episode_jobs(cfg: CollectConfig) -> list[EpisodeJob]:
             seed, noise_seed = np.random.SeedSequence(
                 [cfg.seed, zlib.crc32(task.encode()), episode]
             ).generate_state(2)
-            jobs.append(EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw))
+            job = EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw)
+            jobs.append(dataclasses.replace(job, miss_offset=_miss_offset(cfg, task, episode)))
     return jobs
+
+
+def _miss_offset(cfg: CollectConfig, task: str, episode: int) -> tuple[float, float, float] | None:
+    # Its own stream (the trailing 1), so the reset and noise seeds stay what they were without misses.
+    rng = np.random.default_rng([cfg.seed, zlib.crc32(task.encode()), episode, 1])
+    if rng.random() >= cfg.miss_fraction:
+        return None
+    angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*cfg.miss_distance)
+    return (float(distance * np.cos(angle)), float(distance * np.sin(angle)), 0.0)
 
 
 def run_episode(env: SimEnv, job: EpisodeJob) -> EpisodeResult:
     """Runs the task's expert for one episode; records the clean actions, executes noisy ones."""
     expert = make_expert(job.task, job.grasp_yaw)
+    miss = None
+    if job.miss_offset is not None:
+        miss = MissedGrasp(expert, make_expert(job.task, job.grasp_yaw), np.asarray(job.miss_offset))
     rng = np.random.default_rng(job.noise_seed)
     obs = env.reset(job.seed)
-    expert.reset(env)
+    (miss or expert).reset(env)
     frames: dict[str, list[np.ndarray]] = collections.defaultdict(list)
     actions, rewards, dones = [], [], []
     done, info = False, {"success": False, "step": 0}
     while not done:
-        action = expert.act(env)
+        if miss is None:
+            action = executed = expert.act(env)
+        else:
+            action, executed = miss.act(env)
         noise = np.zeros_like(action)
         noise[:6] = job.noise_scale * rng.standard_normal(6)
         for key, value in obs.items():
             frames[key].append(value)
-        obs, reward, done, info = env.step(np.clip(action + noise, -1.0, 1.0))
+        obs, reward, done, info = env.step(np.clip(executed + noise, -1.0, 1.0))
         actions.append(action)
         rewards.append(reward)
         dones.append(info["success"])
@@ -228,7 +265,10 @@ def _run_jobs(jobs: list[EpisodeJob], workers: list, writers: dict[str, DemoWrit
     """Keeps every worker busy; writes each task's results in episode order. Returns per-task stats."""
     import ray
 
-    stats = {task: {"episodes": 0, "successes": 0, "lengths": []} for task in writers}
+    stats = {
+        task: {"episodes": 0, "successes": 0, "lengths": [], "missed": 0, "missed_kept": 0}
+        for task in writers
+    }
     # Results wait here until every earlier episode of their task is in, so demo order is episode order.
     pending: dict[str, dict[int, EpisodeResult]] = {task: {} for task in writers}
     next_episode = dict.fromkeys(writers, 0)
@@ -253,18 +293,18 @@ def _run_jobs(jobs: list[EpisodeJob], workers: list, writers: dict[str, DemoWrit
 
 
 def _record(result: EpisodeResult, writer: DemoWriter, stats: dict[str, Any]) -> None:
+    job = result.job
     stats["episodes"] += 1
     stats["lengths"].append(result.steps)
+    stats["missed"] += job.miss_offset is not None
     if not result.success:
         return
     stats["successes"] += 1
-    writer.add(
-        result.obs,
-        result.actions,
-        result.rewards,
-        result.dones,
-        attrs={"seed": result.job.seed, "noise_seed": result.job.noise_seed, "episode": result.job.episode},
-    )
+    attrs = {"seed": job.seed, "noise_seed": job.noise_seed, "episode": job.episode}
+    if job.miss_offset is not None:
+        stats["missed_kept"] += 1
+        attrs["miss_offset"] = np.asarray(job.miss_offset)
+    writer.add(result.obs, result.actions, result.rewards, result.dones, attrs=attrs)
 
 
 def _report(cfg: CollectConfig, stats: dict, files: dict[str, Path], seconds: float) -> dict[str, Any]:
@@ -279,6 +319,9 @@ def _report(cfg: CollectConfig, stats: dict, files: dict[str, Path], seconds: fl
             "success_rate": s["successes"] / s["episodes"],
             "mean_length": float(lengths.mean()),
             "max_length": int(lengths.max()),
+            # episodes whose first grasp was missed on purpose, and those of them kept (they succeeded)
+            "missed_grasp_episodes": s["missed"],
+            "missed_grasp_demos": s["missed_kept"],
         }
     steps = sum(sum(s["lengths"]) for s in stats.values())
     return {

@@ -1,5 +1,7 @@
 """Collection: config validation, seeding, one in-process episode, and a 2-worker Ray run."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -20,6 +22,10 @@ from acot.sim.render import RenderProfile
         ({"noise_scale": -0.1}, "noise_scale"),
         ({"seed": -1}, "seed"),
         ({"grasp_yaw": "turn"}, "grasp_yaw='turn': choose one of"),
+        ({"miss_fraction": 1.5}, "miss_fraction=1.5"),
+        ({"miss_distance": (0.05, 0.02)}, "miss_distance"),
+        ({"miss_distance": (0.0, 0.02)}, "miss_distance"),
+        ({"miss_distance": (0.03,)}, r"give \[min, max\]"),
     ],
 )
 def test_config_validation(kwargs, match):
@@ -42,6 +48,38 @@ def test_episode_seeds_are_stable_and_distinct():
     assert episode_jobs(CollectConfig(tasks=("lift",), episodes_per_task=20, seed=4))[0].seed != jobs[0].seed
     # A task's seeds do not depend on which other tasks are collected with it.
     assert episode_jobs(CollectConfig(tasks=("stack",), episodes_per_task=20, seed=3)) == jobs[20:]
+
+
+def test_missed_grasps_are_drawn_by_seed_without_changing_the_episode_seeds():
+    plain = episode_jobs(CollectConfig(tasks=("lift",), episodes_per_task=200, seed=3))
+    cfg = CollectConfig(
+        tasks=("lift",), episodes_per_task=200, seed=3, miss_fraction=0.3, miss_distance=(0.02, 0.04)
+    )
+    missed = episode_jobs(cfg)
+    assert all(j.miss_offset is None for j in plain) and missed == episode_jobs(cfg)
+    assert [(j.seed, j.noise_seed) for j in missed] == [(j.seed, j.noise_seed) for j in plain]
+    offsets = np.array([j.miss_offset for j in missed if j.miss_offset is not None])
+    assert 40 <= len(offsets) <= 80  # 30% of 200, give or take the draw
+    distance = np.linalg.norm(offsets[:, :2], axis=1)
+    assert np.all((distance >= 0.02) & (distance <= 0.04)) and np.all(offsets[:, 2] == 0)
+    assert np.ptp(np.arctan2(offsets[:, 1], offsets[:, 0])) > 5  # directions all around the object
+
+
+def test_missed_grasp_episode_shows_the_recovery(lift_env):
+    job = EpisodeJob("lift", 0, seed=11, noise_seed=12, noise_scale=0.1)
+    plain = run_episode(lift_env, job)
+    missed = run_episode(lift_env, dataclasses.replace(job, miss_offset=(0.0, 0.035, 0.0)))
+    assert plain.success and missed.success and missed.steps > plain.steps + 15
+    q = missed.obs["robot0_gripper_qpos"]
+    width = q[:, 0] - q[:, 1]
+    # The decoy closed the fingers well past a cube's width (4 cm): it missed; the expert's labels
+    # said open at those frames, then closed once, on the cube.
+    missed_at = np.flatnonzero(width < 0.02)
+    assert len(missed_at) > 0 and np.all(missed.actions[missed_at, 6] == -1.0)
+    closes = np.flatnonzero(np.diff(missed.actions[:, 6]) > 0)
+    assert len(closes) == 1 and closes[0] > missed_at[-1]
+    # Labels are the expert's from the first step (the decoy only executes): the first is the plain run's.
+    np.testing.assert_array_equal(missed.actions[0], plain.actions[0])
 
 
 def test_run_episode_records_clean_actions(lift_env):

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from acot.sim.env import SimEnv
-from acot.sim.experts import make_expert, square_grasp_yaw, top_down, yaw_of
+from acot.sim.experts import MissedGrasp, make_expert, square_grasp_yaw, top_down, yaw_of
 
 
 def test_top_down_points_the_gripper_down():
@@ -76,3 +76,40 @@ def test_keep_grasps_at_the_starting_yaw_and_align_turns_to_the_cube(profile32):
             assert turns == pytest.approx(round(turns), abs=0.05)
             turned.append(np.abs(aligned[:, 5]).max())
     assert max(turned) > 0.2  # the cubes lie at random yaws: some needed a turn
+
+
+def test_planning_again_leaves_the_can_target_where_it_was(profile32):
+    """The can expert shifts its drop point inside the bin; that once moved robosuite's own target with it,
+    so every replan (after a slipped grasp or a missed one) dropped the can further off."""
+    with SimEnv("pick_place_can", profile32, cameras=()) as env:
+        env.reset(0)
+        rs = env.robosuite_env
+        before = np.array(rs.target_bin_placements[rs.object_id])
+        expert = make_expert("pick_place_can")
+        for _ in range(3):
+            expert.reset(env)
+        np.testing.assert_array_equal(rs.target_bin_placements[rs.object_id], before)
+
+
+def test_missed_grasp_hands_over_once_the_fingers_stop(profile32):
+    with SimEnv("lift", profile32, cameras=()) as env:
+        env.reset(3)
+        demo = MissedGrasp(make_expert("lift"), make_expert("lift"), np.array([0.035, 0.0, 0.0]))
+        demo.reset(env)
+        stages, lateral = [], []
+        for _ in range(80):
+            label, executed = demo.act(env)
+            stages.append(demo.stage)
+            state = env.privileged_state()
+            lateral.append(np.linalg.norm((state["cube_pos"] - state["robot0_eef_pos"])[:2]))
+            if demo.stage == "squeeze":
+                np.testing.assert_array_equal(executed, [0, 0, 0, 0, 0, 0, 1.0])
+            if demo.stage == "expert":
+                np.testing.assert_array_equal(executed, label)
+            env.step(executed)
+        # decoy, then a few squeezing steps, then the expert for good
+        runs = [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s]
+        assert runs == ["decoy", "squeeze", "expert"]
+        assert 1 <= stages.count("squeeze") <= MissedGrasp.MAX_SQUEEZE + 1
+        # The decoy aimed at the shifted cube: it closed beside the real one.
+        assert lateral[stages.index("expert")] > 0.025
