@@ -14,7 +14,7 @@ The 2026-12-15 reading on Lift (a 24/30 policy): every first close within 1.5 cm
 included; first-yaw correlation -0.08 with the `align` expert, which turned to the cube's faces.
 The 2026-12-17 reading on Stack (the 5/30 policy of 30% missed-grasp demos, 6 episodes, 0 successes): every
 first close within ~1 cm of the red cube; then the carry (the expert's `lift` phase) has the largest policy -
-expert gap (0.4-0.8 action units against 0.1-0.25 while picking): the policy lifts 7-10 cm, commands ~0
+expert gap (0.4-0.8 action units against 0.1-0.25 in descend and grasp): the policy lifts 7-10 cm, commands ~0
 toward the green cube where the expert commands full speed, and wanders.
 """
 

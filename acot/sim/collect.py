@@ -142,17 +142,18 @@ def episode_jobs(cfg: CollectConfig) -> list[EpisodeJob]:
     for task in cfg.tasks:
         for episode in range(cfg.episodes_per_task):
             # crc32: a stable task id (Python's hash() is salted per process).
-            seed, noise_seed = np.random.SeedSequence(
-                [cfg.seed, zlib.crc32(task.encode()), episode]
-            ).generate_state(2)
-            job = EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw)
-            jobs.append(dataclasses.replace(job, miss_offset=_miss_offset(cfg, task, episode)))
+            episode_key = [cfg.seed, zlib.crc32(task.encode()), episode]
+            seed, noise_seed = np.random.SeedSequence(episode_key).generate_state(2)
+            miss = _miss_offset(cfg, episode_key)
+            jobs.append(
+                EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw, miss)
+            )
     return jobs
 
 
-def _miss_offset(cfg: CollectConfig, task: str, episode: int) -> tuple[float, float, float] | None:
+def _miss_offset(cfg: CollectConfig, episode_key: list[int]) -> tuple[float, float, float] | None:
     # Its own stream (the trailing 1), so the reset and noise seeds stay what they were without misses.
-    rng = np.random.default_rng([cfg.seed, zlib.crc32(task.encode()), episode, 1])
+    rng = np.random.default_rng([*episode_key, 1])
     if rng.random() >= cfg.miss_fraction:
         return None
     angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*cfg.miss_distance)
@@ -164,7 +165,7 @@ def run_episode(env: SimEnv, job: EpisodeJob) -> EpisodeResult:
     expert = make_expert(job.task, job.grasp_yaw)
     miss = None
     if job.miss_offset is not None:
-        miss = MissedGrasp(expert, make_expert(job.task, job.grasp_yaw), np.asarray(job.miss_offset))
+        miss = MissedGrasp(expert, make_expert(job.task, job.grasp_yaw), job.miss_offset)
     rng = np.random.default_rng(job.noise_seed)
     obs = env.reset(job.seed)
     (miss or expert).reset(env)

@@ -29,7 +29,7 @@ recovered (lift 15/15, stack 16/17, pick_place_can 10/10), each ~30-60 steps lon
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -289,7 +289,7 @@ class MissedGrasp:
     SETTLED = 5e-4
     MAX_SQUEEZE = 15  # steps
 
-    def __init__(self, expert: ScriptedExpert, decoy: ScriptedExpert, offset: np.ndarray) -> None:
+    def __init__(self, expert: ScriptedExpert, decoy: ScriptedExpert, offset: Sequence[float]) -> None:
         assert type(expert) is type(decoy), "the decoy runs the expert's own task"
         self.expert, self.decoy = expert, decoy
         self.offset = np.asarray(offset, dtype=np.float64)
