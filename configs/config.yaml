@@ -24,6 +24,8 @@ collect:
   grasp_yaw: keep       # keep the gripper's yaw for a grasp, or align it with the cube (acot/sim/experts.py)
   miss_fraction: 0.3    # episodes whose first grasp misses on purpose, so the demo shows the recovery (README)
   miss_distance: [0.025, 0.045]   # metres beside the object those grasps close (acot/sim/experts.py MissedGrasp)
+  misplace_fraction: 0.0   # of the other Stack episodes: set down beside the target first, then corrected (README)
+  misplace_distance: [0.025, 0.045]   # metres off the target those placements are (MissedPlace)
 
 convert:
   workers: 2

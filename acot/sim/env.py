@@ -17,6 +17,8 @@ Observation (numpy arrays, robosuite key names so files read like robomimic's):
     object_offsets [3 * MAX_OBJECTS]  position of each object the task moves minus the gripper's (world
                      frame, m; TaskSpec.object_keys), zeros in unused slots so every task has one width:
                      the privileged target of the `sim` auxiliary loss (model.aux)
+    object_positions [3 * MAX_OBJECTS]  the same objects' world positions (m), zeros in unused slots: the
+                     second half of that target, which a fixed camera maps to pixels directly
 
 An episode ends (done) on success or after the task's max_steps; robosuite's own horizon
 is disabled so stepping past it never raises.
@@ -151,10 +153,12 @@ class SimEnv:
     def _format(self, raw: dict[str, np.ndarray]) -> Obs:
         obs = {image_key(c): np.ascontiguousarray(raw[image_key(c)]) for c in self.cameras}
         obs.update({ours: np.array(raw[theirs]) for theirs, ours in LOW_DIM_KEYS.items()})
-        offsets = np.zeros((MAX_OBJECTS, 3))
+        positions = np.zeros((MAX_OBJECTS, 3))
         for slot, key in enumerate(self.task.object_keys):
-            offsets[slot] = np.asarray(raw[key]) - raw["robot0_eef_pos"]
-        obs["object_offsets"] = offsets.reshape(-1)
+            positions[slot] = raw[key]
+        used = np.arange(MAX_OBJECTS)[:, None] < len(self.task.object_keys)
+        obs["object_offsets"] = np.where(used, positions - raw["robot0_eef_pos"], 0.0).reshape(-1)
+        obs["object_positions"] = positions.reshape(-1)
         return obs
 
 

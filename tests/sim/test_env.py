@@ -27,12 +27,15 @@ def test_observation_layout(env):
         "robot0_joint_pos": (7,),
         "object": (10,),
         "object_offsets": (6,),
+        "object_positions": (6,),
     }
     # the cube minus the gripper (robosuite's gripper_to_cube_pos), then an unused slot
     state = env.privileged_state()
     np.testing.assert_allclose(obs["object_offsets"][:3], state["cube_pos"] - state["robot0_eef_pos"])
     np.testing.assert_allclose(obs["object_offsets"][:3], state["gripper_to_cube_pos"], atol=1e-9)
     np.testing.assert_array_equal(obs["object_offsets"][3:], 0.0)
+    np.testing.assert_allclose(obs["object_positions"][:3], state["cube_pos"])
+    np.testing.assert_array_equal(obs["object_positions"][3:], 0.0)
 
 
 def test_images_are_upright(env):
