@@ -6,6 +6,7 @@ stages:
     cmd: >-
       acot collect benchmark=${benchmark} collect.episodes_per_task=${collect.episodes_per_task}
       collect.seed=${collect.seed} collect.grasp_yaw=${collect.grasp_yaw} collect.miss_fraction=${collect.miss_fraction}
+      collect.misplace_fraction=${collect.misplace_fraction}
       collect.workers=${collect.workers}
       output=data/raw/${benchmark} report=metrics/collect.json
     deps:

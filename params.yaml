@@ -6,6 +6,7 @@ collect:
   seed: 0
   grasp_yaw: keep
   miss_fraction: 0.3
+  misplace_fraction: 0.0
   workers: 2
 convert:
   workers: 2
