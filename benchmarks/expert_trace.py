@@ -115,11 +115,12 @@ def main() -> None:
     parser.add_argument("--grasp-yaw", default="keep", choices=sorted(GRASP_YAWS), help="the demos' expert")
     parser.add_argument("--seed", type=int, default=100_000, help="episode i resets with seed + i")
     parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of the benchmark, as given to training")
     args = parser.parse_args()
     if not (args.policy / "config.json").is_file():
         raise SystemExit(f"--policy {args.policy}: not a policy directory (no config.json); use <run>/policy")
 
-    overrides = [f"benchmark={args.benchmark}", f"policy={args.policy}"]
+    overrides = [f"benchmark={args.benchmark}", f"policy={args.policy}", *args.overrides]
     if args.max_steps is not None:
         overrides.append(f"+rollout.env.max_steps.{args.task}={args.max_steps}")
     cfg = compose(overrides)

@@ -46,8 +46,8 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     that disagrees with the benchmark is an error rather than a silent mismatch between data and model.
     A benchmark's own `model:` section (e.g. `sim`'s environment-state target) sits under the preset's and the
     command line's `model.*` values, so `+model.aux.kind=none` still turns it off.
-    The cameras default to the benchmark's (a third camera is not silently dropped); `model.image_keys=`
-    may still pick a subset.
+    The cameras default to the benchmark's inputs (a third camera is not silently dropped; first-frame inputs
+    included); `model.image_keys=` may still pick a subset.
     """
     from acot.model.config import model_config_from_dict
 
@@ -81,7 +81,7 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
             )
         node["aux"] = aux
     state_mode = node.get("state_mode", "continuous" if spec.use_state else "none")
-    image_keys = node.get("image_keys", list(spec.features.image_features))
+    image_keys = node.get("image_keys", list(spec.features.input_image_features))
     return model_config_from_dict({**node, **derived, "state_mode": state_mode, "image_keys": image_keys})
 
 

@@ -96,3 +96,18 @@ def test_auxiliary_target_width_comes_from_the_benchmark():
     assert (off.aux.kind, off.vision.keypoints) == ("none", 0)
     plain_libero = compose(["benchmark=libero"])
     assert model_config(plain_libero, dataset_spec(plain_libero), None).aux.kind == "none"
+
+
+def test_first_frame_cameras_become_model_inputs():
+    from pipelines.common import model_config
+
+    cfg = compose(["benchmark.spec.features.first_frame_cameras=[front]"])
+    spec = dataset_spec(cfg)
+    model = model_config(cfg, spec, 9)
+    assert model.image_keys == (
+        "observation.images.front",
+        "observation.images.wrist",
+        "observation.images.front_first",
+    )
+    assert spec.features.image_features == model.image_keys[:2]  # stored cameras: unchanged
+    assert model_config(compose([]), dataset_spec(compose([])), 9).image_keys == model.image_keys[:2]

@@ -61,6 +61,32 @@ def test_rmse_per_task_and_dimension_matches_a_direct_computation(tmp_path, monk
         assert row["rmse_per_dim"][2] is None  # the fixture's third dimension is always 0: an unused slot
         np.testing.assert_allclose(row["rmse_per_dim"][:2], want[:2], rtol=1e-3, atol=1e-3)
 
+    # Binned by the object's distance from the gripper (the norm of its offset): a split at the median
+    # distance puts every frame in one of two bins, each with its own RMSE.
+    distance = np.linalg.norm(table.env_state[frames] * 100, axis=1)
+    edges = [0.0, float(np.median(distance)), float(distance.max()) + 1.0]
+    binned = env_state_error.env_state_error(
+        tmp_path / "policy", root, spec, val_fraction=0.5, seed=0, batch=5, distance_edges=edges
+    )
+    for name, row in binned["per_task"].items():
+        task = next(i for i, text in table.tasks.items() if text == name)
+        rows = table.task_index[frames] == task
+        bins = row["by_distance"]["slot 0"]
+        assert [(b["lo"], b["hi"]) for b in bins] == list(zip(edges, edges[1:]))
+        assert sum(b["frames"] for b in bins) == rows.sum()
+        for b in bins:
+            inside = rows & (distance >= b["lo"]) & (distance < b["hi"])
+            assert b["frames"] == inside.sum()
+            if inside.any():
+                want = np.sqrt((error[inside] ** 2).mean(axis=0))
+                np.testing.assert_allclose(b["rmse_per_dim"], want, rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match="increasing edges"):
+        env_state_error.env_state_error(tmp_path / "policy", root, spec, 0.5, 0, distance_edges=[3.0, 1.0])
+    with pytest.raises(ValueError, match="slot-size"):
+        env_state_error.env_state_error(
+            tmp_path / "policy", root, spec, 0.5, 0, distance_edges=[0.0, 1.0], slot_size=2
+        )
+
     plain = model_config_from_dict(MODEL)
     save_policy(tmp_path / "plain", ACoTPolicy(plain), plain, stats)
     with pytest.raises(ValueError, match="model.aux.kind=none"):

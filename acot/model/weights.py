@@ -84,12 +84,8 @@ def save_policy(
     return directory
 
 
-def load_policy(
-    directory: str | Path, device: str | torch.device = "cpu"
-) -> tuple[nn.Module, ModelConfig, dict]:
-    """-> (ACoTPolicy with the saved weights, its ModelConfig, norm stats as plain JSON data)."""
-    from acot.model.policy import ACoTPolicy
-
+def load_policy_config(directory: str | Path) -> ModelConfig:
+    """The ModelConfig of a policy directory, without its weights."""
     directory = Path(directory)
     for name in (WEIGHTS_FILE, CONFIG_FILE, NORM_STATS_FILE):
         if not (directory / name).is_file():
@@ -101,7 +97,17 @@ def load_policy(
         raise ValueError(
             f"{directory / CONFIG_FILE}: unsupported format_version {meta.get('format_version')!r}."
         )
-    cfg = model_config_from_dict(meta["model"])
+    return model_config_from_dict(meta["model"])
+
+
+def load_policy(
+    directory: str | Path, device: str | torch.device = "cpu"
+) -> tuple[nn.Module, ModelConfig, dict]:
+    """-> (ACoTPolicy with the saved weights, its ModelConfig, norm stats as plain JSON data)."""
+    from acot.model.policy import ACoTPolicy
+
+    directory = Path(directory)
+    cfg = load_policy_config(directory)
     with torch.device("meta"):  # no random init of weights about to be overwritten
         model = ACoTPolicy(cfg)
     state = load_file(str(directory / WEIGHTS_FILE), device=str(device))

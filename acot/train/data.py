@@ -87,6 +87,12 @@ class EpisodeTable:
     def __len__(self) -> int:
         return len(self.actions)
 
+    def episode_start(self) -> np.ndarray:
+        """[N] int64: the dataset index of the first frame of each frame's episode."""
+        index = np.arange(len(self))
+        first = np.r_[True, self.episode_index[1:] != self.episode_index[:-1]]
+        return np.maximum.accumulate(np.where(first, index, 0))
+
     def window(self, index: int, length: int) -> tuple[np.ndarray, np.ndarray]:
         """a[t : t + length] with LeRobot's padding (the episode's last action repeated, flagged)."""
         idx = index + np.arange(length)
@@ -261,6 +267,11 @@ class ChunkDataset(Dataset):
         self.table, self.cache, self.augment, self.seed = table, frame_cache, augment, seed
         self.state_dropout = state_dropout
         self.cameras = [k for k in model.image_keys if k in spec.features.image_features]
+        # derived input -> stored camera, for the first-frame inputs the model takes (FeatureMap)
+        self.first_frames = {
+            k: src for k, src in spec.features.first_frame_features.items() if k in model.image_keys
+        }
+        self.episode_start = table.episode_start() if self.first_frames else None
         self._lerobot = None  # opened lazily, in the worker process that decodes
 
     def __len__(self) -> int:
@@ -290,6 +301,17 @@ class ChunkDataset(Dataset):
             item_ = self._decoded(index)
             images = {cam: item_[cam] for cam in self.cameras}  # float [3, h, w] in [0, 1]
             window, is_pad = item_[ACTION], item_[f"{ACTION}_is_pad"]
+        if self.first_frames:
+            start = int(self.episode_start[index])
+            if self.cache is not None:
+                first = {
+                    k: torch.from_numpy(np.array(self.cache[src][start])).permute(2, 0, 1)
+                    for k, src in self.first_frames.items()
+                }
+            else:
+                item_ = self._decoded(start)
+                first = {k: item_[src] for k, src in self.first_frames.items()}
+            images.update(first)
         rng = np.random.default_rng([self.seed, key, _AUGMENT])
         sample = {"task": self.table.tasks[int(self.table.task_index[index])], "key": key}
         for cam, image in images.items():
@@ -393,9 +415,7 @@ def camera_partners(picks: np.ndarray, table: EpisodeTable) -> dict[int, int]:
     """For each picked frame, the pick that lends it its images for ``val/camera_reliance``: one of the same
     task from another episode, nearest in episode progress, so the swap changes where the objects are and
     nothing else (else a pick of another episode, else the frame itself: reliance 0 for that frame)."""
-    index = np.arange(len(table))
-    first = np.r_[True, table.episode_index[1:] != table.episode_index[:-1]]
-    start = np.maximum.accumulate(np.where(first, index, 0))
+    index, start = np.arange(len(table)), table.episode_start()
     progress = (index - start) / np.maximum(table.episode_end - start, 1)
     partners = {}
     for f in map(int, picks):

@@ -13,6 +13,9 @@ spec:
     env_state_keys: [object_offsets]
     env_state_dim: 6
     image_fix: none     # acot.sim renders upright already
+    # cameras whose episode-start image is one more input (observation.images.<cam>_first; FeatureMap);
+    # [front] scored worse on sim (README, "Training seeds, and the green cube behind the arm")
+    first_frame_cameras: []
 sim:
   tasks: [lift, stack, pick_place_can]
 # The embedded recipe's model settings for this data, under the preset's and the command line's model.*

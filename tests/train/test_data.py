@@ -190,3 +190,42 @@ def test_camera_partners_share_the_task_not_the_episode(dataset):
     shares = [D.validation_batches(picks, 2, rank, 2) for rank in range(2)]
     covered = sorted(f for share in shares for batch in share for f, _ in batch)
     assert covered == sorted(picks.tolist())
+
+
+def test_first_frame_inputs_are_the_episode_start_in_both_paths(parts, spec):
+    """observation.images.front_first is the front camera at the episode's first frame, cached or decoded,
+    and goes through the same (keyed) augmentation as a stored camera."""
+    import dataclasses
+
+    root, model, table, cache, norm = parts
+    first_spec = dataclasses.replace(
+        spec, features=dataclasses.replace(spec.features, first_frame_cameras=("front",))
+    )
+    key, src = "observation.images.front_first", "observation.images.front"
+    assert first_spec.features.input_image_features == (*spec.features.image_features, key)
+    model3 = dataclasses.replace(model, image_keys=first_spec.features.input_image_features)
+    cached = D.ChunkDataset(root, first_spec, model3, norm, table, frame_cache=cache, augment=None, seed=0)
+    decoded = D.ChunkDataset(root, first_spec, model3, norm, table, frame_cache=None, augment=None, seed=0)
+    plain = D.ChunkDataset(root, spec, model, norm, table, frame_cache=cache, augment=None, seed=0)
+    for index, start in ((0, 0), (17, 0), (29, 0), (30, 30), (57, 30), (len(table) - 1, len(table) - 30)):
+        a, b = cached[(index, 5)], decoded[(index, 5)]
+        torch.testing.assert_close(a[key], b[key])
+        torch.testing.assert_close(a[key], plain[(start, 5)][src])
+        torch.testing.assert_close(a[src], plain[(index, 5)][src])  # the current frame is untouched
+    assert not torch.equal(cached[(17, 0)][key], cached[(17, 0)][src])  # the fixture's frames differ in time
+    batch = D.Collate(model3, 0, 1)([cached[(17, 0)], cached[(40, 1)]])
+    assert set(batch["obs"].images) == set(model3.image_keys) and batch["obs"].image_masks[key].all()
+
+
+def test_first_frame_cameras_must_name_cameras(spec):
+    import dataclasses
+
+    with pytest.raises(ValueError, match="first_frame_cameras"):
+        dataclasses.replace(spec.features, first_frame_cameras=("top",))
+    with pytest.raises(ValueError, match="first_frame_cameras"):
+        dataclasses.replace(spec.features, first_frame_cameras=("front", "front"))
+    with pytest.raises(ValueError, match="clash"):
+        dataclasses.replace(
+            spec.features, cameras={"a": "front", "b": "front_first"}, first_frame_cameras=("front",)
+        )
+    dataclasses.replace(spec.features, cameras={"a": "front", "b": "front_first"})  # fine without the inputs

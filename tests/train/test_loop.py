@@ -101,3 +101,42 @@ def test_auxiliary_environment_state_target_trains_and_is_reported(tmp_path, spe
     bad = dataclasses.replace(job, dataset=plain_root, spec=plain_spec, run_dir=tmp_path / "bad")
     with pytest.raises(ValueError, match="env_state_keys"):
         train(bad, Dist())
+
+
+def test_first_frame_inputs_train_export_and_serve(tmp_path, make_job, spec):
+    """first_frame_cameras end to end in one process: the frame cache holds only stored cameras, the exported
+    policy takes the derived input, and a runner for the benchmark serves it (and refuses a spec without)."""
+    import dataclasses
+
+    import numpy as np
+
+    from acot.eval.policy_runner import PolicyRunner
+    from acot.model.policy import ACoTPolicy
+    from acot.model.weights import save_policy
+    from acot.train.checkpoint import export_weights, latest_checkpoint
+
+    first_spec = dataclasses.replace(
+        spec, features=dataclasses.replace(spec.features, first_frame_cameras=("front",))
+    )
+    job = make_job(tmp_path, steps=4, eval_every=4)
+    job = dataclasses.replace(
+        job,
+        spec=first_spec,
+        model=dataclasses.replace(job.model, image_keys=first_spec.features.input_image_features),
+    )
+    result = train(job, Dist())
+    assert result["step"] == 4
+    assert sorted(p.name for p in (tmp_path / "frame_cache").glob("*.npy")) == [
+        "observation.images.front.npy",
+        "observation.images.wrist.npy",
+    ]
+    policy = ACoTPolicy(job.model)
+    policy.load_state_dict(export_weights(latest_checkpoint(tmp_path / "checkpoints")))
+    save_policy(tmp_path / "policy", policy, job.model, job.norm_stats)
+    runner = PolicyRunner.from_dir(tmp_path / "policy", first_spec)
+    assert runner.metadata["image_keys"][-1] == "observation.images.front_first"
+    obs = {k: np.zeros((32, 32, 3), np.uint8) for k in first_spec.features.input_image_features}
+    obs.update({"prompt": "pick", "observation.state": np.zeros(8, np.float32)})
+    assert runner.infer(obs, seed=0)["actions"].shape == (6, 7)
+    with pytest.raises(ValueError, match="first_frame_cameras"):
+        PolicyRunner.from_dir(tmp_path / "policy", spec)
