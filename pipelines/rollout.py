@@ -141,9 +141,8 @@ def main(cfg: DictConfig) -> int:
         fingerprint.update(server=_server_fingerprint(rollout.server, spec))
     if rollout.method == "policy":
         policy_dir = required_path(cfg, "policy", exists=True, example="runs/sim/policy").resolve()
-        check_first_frames(
-            load_policy_config(policy_dir).image_keys, spec
-        )  # before Ray, where the error is plain
+        # before Ray, where the error is plain
+        check_first_frames(load_policy_config(policy_dir).image_keys, spec)
         inference, safety = policy_settings(cfg)
         policy = PolicySource(str(policy_dir), spec, inference, safety)
         fingerprint.update(

@@ -11,6 +11,7 @@ EAR), s = ``ref_stride``; the coarse chunk is a[t : t + (H_ref - 1) * s + 1 : s]
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -178,6 +179,13 @@ class FeatureMap:
     def input_image_features(self) -> tuple[str, ...]:
         """What a policy of this benchmark sees: the stored cameras, then the first-frame ones."""
         return self.image_features + tuple(self.first_frame_features)
+
+    def sources(self, inputs: Iterable[str]) -> tuple[str, ...]:
+        """The stored cameras that these policy image inputs read, in stored order: a first-frame input
+        reads its camera (at the episode's start), and inputs the dataset does not store read nothing."""
+        first = self.first_frame_features
+        read = {first.get(key, key) for key in inputs}
+        return tuple(key for key in self.image_features if key in read)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ VARIANTS = ("baseline", "ear", "iar", "ear_iar")
 STATE_MODES = ("none", "discrete", "continuous")
 VISION_STEMS = ("patch", "conv")
 KEYPOINT_READOUTS = ("tokens", "summary")
+KEYPOINT_HEATS = ("standardized", "raw")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
@@ -104,10 +105,24 @@ class VisionConfig:
     # How the keypoints enter the tower (acot/model/siglip.py): `tokens`, one per keypoint (K per camera);
     # `summary`, one token per camera embedding all 2K coordinates.
     keypoint_readout: str = "tokens"
+    # What the spatial softmax of each keypoint sees (acot/model/siglip.py): `standardized`, each heatmap
+    # shifted and scaled to zero mean and unit variance over its pixels, so softmax(temperature * map) starts
+    # peaked whatever the net's output scale; `raw`, the maps as the net gives them (Levine et al.), which at
+    # initialisation are nearly flat over 32x32 positions and, in 3 of 4 `sim` seeds, stayed so (README).
+    keypoint_heat: str = "standardized"
+    # The softmax temperature at initialisation (learned after). 2 on a standardized map: entropy ~log(n) - 2,
+    # the sharpness the good `raw` seed reached by itself. `raw` runs before this option used 1.
+    keypoint_temperature: float = 2.0
 
     def __post_init__(self) -> None:
         _check_choice("vision.stem", self.stem, VISION_STEMS)
         _check_choice("vision.keypoint_readout", self.keypoint_readout, KEYPOINT_READOUTS)
+        _check_choice("vision.keypoint_heat", self.keypoint_heat, KEYPOINT_HEATS)
+        if not self.keypoint_temperature > 0:
+            raise ValueError(
+                f"vision.keypoint_temperature={self.keypoint_temperature}: the initial softmax temperature "
+                "must be > 0 (2.0 for standardized heatmaps, 1.0 for raw ones)"
+            )
         if self.keypoints < 0:
             raise ValueError(
                 f"vision.keypoints={self.keypoints}: use 0 (no keypoint tokens) or a count such as 16"

@@ -9,6 +9,7 @@ of bidirectional attention and a tanh-GELU MLP, then a final LayerNorm. Names fo
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -95,6 +96,11 @@ class SpatialKeypoints(nn.Module):
     map (with a learned temperature) weights the pixel coordinates. The coordinates are a smooth, sub-pixel
     function of where a feature is, which a patch token (one vector per 16 px square) has to learn to encode
     from data. Subclasses embed them as tokens (`VisionConfig.keypoint_readout`).
+
+    A softmax over 1024 positions of small logits is nearly flat: every keypoint sits near the image centre
+    and each logit's gradient is scaled by its ~1/1024 weight, so a net that starts so can stay so (three of
+    four `sim` seeds did, README). `VisionConfig.keypoint_heat=standardized` fixes the maps' contrast
+    instead: the net chooses where each map is high, the temperature alone how sharp it is.
     """
 
     def __init__(self, cfg: VisionConfig):
@@ -109,10 +115,14 @@ class SpatialKeypoints(nn.Module):
             nn.GELU(),
             nn.Conv2d(channels, cfg.keypoints, 1),
         )
-        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.heat = HEATS[cfg.keypoint_heat]
+        self.log_temperature = nn.Parameter(torch.full((), math.log(cfg.keypoint_temperature)))
+
+    def heatmaps(self, images: Tensor) -> Tensor:  # -> [b, K, S / 2, S / 2], what the softmax sees
+        return self.heat(self.features(images))
 
     def coordinates(self, images: Tensor) -> Tensor:  # -> [b, K, 2] (y, x)
-        return spatial_soft_argmax(self.features(images), self.log_temperature.exp())
+        return spatial_soft_argmax(self.heatmaps(images), self.log_temperature.exp())
 
 
 class KeypointTokens(SpatialKeypoints):
@@ -150,6 +160,17 @@ class KeypointSummary(SpatialKeypoints):
 
 
 KEYPOINT_READOUTS: dict[str, type[SpatialKeypoints]] = {"tokens": KeypointTokens, "summary": KeypointSummary}
+
+
+def standardize_heat(heat: Tensor, eps: float = 1e-5) -> Tensor:
+    """heat [b, K, h, w] -> each map shifted and scaled to zero mean, unit variance over its h * w pixels
+    (float32; a constant map becomes zeros, i.e. a flat softmax)."""
+    flat = heat.flatten(2).float()
+    mean, std = flat.mean(dim=-1, keepdim=True), flat.std(dim=-1, keepdim=True)
+    return ((flat - mean) / (std + eps)).view_as(heat)
+
+
+HEATS: dict[str, Callable[[Tensor], Tensor]] = {"standardized": standardize_heat, "raw": lambda heat: heat}
 
 
 def spatial_soft_argmax(heat: Tensor, temperature: Tensor | float = 1.0) -> Tensor:

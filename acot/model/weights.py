@@ -97,7 +97,16 @@ def load_policy_config(directory: str | Path) -> ModelConfig:
         raise ValueError(
             f"{directory / CONFIG_FILE}: unsupported format_version {meta.get('format_version')!r}."
         )
-    return model_config_from_dict(meta["model"])
+    return model_config_from_dict(_upgrade(meta["model"]))
+
+
+def _upgrade(model: dict[str, Any]) -> dict[str, Any]:
+    """Fields added to ModelConfig after a policy was saved, set to what that policy was trained with."""
+    vision = model.get("vision")
+    if isinstance(vision, dict) and "keypoint_heat" not in vision:
+        # written before vision.keypoint_heat existed: its keypoints were trained on raw heatmaps
+        model = {**model, "vision": {**vision, "keypoint_heat": "raw"}}
+    return model
 
 
 def load_policy(

@@ -252,9 +252,7 @@ def build_data(job: TrainJob, env: Dist, layout: BatchLayout, start_step: int):
 
 def _frame_cache(job: TrainJob, env: Dist):
     cfg = job.train.data
-    first = job.spec.features.first_frame_features
-    stored = {first.get(k, k) for k in job.model.image_keys}  # a first-frame input reads its camera's frames
-    cameras = [k for k in job.spec.features.image_features if k in stored]
+    cameras = list(job.spec.features.sources(job.model.image_keys))
     use = cfg.frame_cache
     if use is None:
         use = cache_bytes(job.dataset, cameras) <= cfg.cache_max_gib * 2**30

@@ -124,3 +124,7 @@ def test_vision_stem_choices_are_validated():
         VisionConfig(keypoints=16, keypoint_readout="sumary")
     with pytest.raises(ValueError, match="keypoint_channels must be a positive integer"):
         VisionConfig(keypoints=16, keypoint_channels=0)
+    with pytest.raises(ValueError, match="Did you mean 'raw'"):
+        VisionConfig(keypoints=16, keypoint_heat="rwa")
+    with pytest.raises(ValueError, match="initial softmax temperature must be > 0"):
+        VisionConfig(keypoints=16, keypoint_temperature=0.0)

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
 from torch import nn
 
+from acot.model.config import VisionConfig
 from acot.model.policy import ACoTPolicy
-from acot.model.siglip import spatial_soft_argmax
+from acot.model.siglip import KeypointTokens, spatial_soft_argmax, standardize_heat
 from tests.model.helpers import VARIANTS, make_observation, make_targets, tiny_config
 
 
@@ -187,6 +189,53 @@ def test_spatial_soft_argmax_matches_a_loop_reference():
     peak = torch.full((1, 1, 5, 7), -1e4)
     peak[0, 0, 4, 1] = 0.0  # a single hot pixel: bottom row, second column
     torch.testing.assert_close(spatial_soft_argmax(peak)[0, 0], torch.tensor([1.0, -2 / 3]))
+
+
+def test_standardize_heat_gives_each_map_zero_mean_unit_variance():
+    torch.manual_seed(0)
+    heat = torch.randn(2, 3, 5, 7) * torch.tensor([0.1, 1.0, 50.0])[None, :, None, None] + 3.0
+    z = standardize_heat(heat)
+    assert z.shape == heat.shape
+    torch.testing.assert_close(z.flatten(2).mean(-1), torch.zeros(2, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(z.flatten(2).std(-1), torch.ones(2, 3), atol=1e-3, rtol=0)
+    # the soft argmax of a standardized map does not depend on the map's scale or offset
+    torch.testing.assert_close(
+        spatial_soft_argmax(z),
+        spatial_soft_argmax(standardize_heat(4.0 * heat - 1.0)),
+        atol=1e-4,
+        rtol=0,
+    )
+    assert torch.equal(standardize_heat(torch.full((1, 1, 4, 4), 2.5)), torch.zeros(1, 1, 4, 4))
+
+
+def test_standardized_keypoints_start_peaked_where_raw_ones_start_flat():
+    """The failure seen in three of four `sim` seeds: raw heatmaps of a freshly initialised net give a nearly
+    uniform softmax over 32x32 positions, so every keypoint sits at the centre whatever the image. The
+    standardized default starts with keypoints that move with the image."""
+    torch.manual_seed(0)
+    images = torch.rand(16, 3, 64, 64) * 2 - 1
+    spread, entropy = {}, {}
+    for heat, temperature in [("raw", 1.0), ("standardized", 2.0)]:
+        cfg = VisionConfig(
+            patch_size=16,
+            width=32,
+            depth=1,
+            mlp_dim=32,
+            num_heads=2,
+            keypoints=8,
+            keypoint_channels=16,
+            keypoint_heat=heat,
+            keypoint_temperature=temperature,
+        )
+        keypoints = KeypointTokens(cfg)
+        assert keypoints.log_temperature.exp().item() == pytest.approx(temperature)
+        with torch.no_grad():
+            weights = (keypoints.heatmaps(images).flatten(2) * temperature).softmax(-1)  # [16, 8, 1024]
+            entropy[heat] = -(weights * weights.log()).sum(-1).mean().item()
+            spread[heat] = keypoints.coordinates(images).std(dim=0).norm(dim=-1).mean().item()
+    flat = math.log(32 * 32)
+    assert entropy["raw"] > flat - 0.2 and entropy["standardized"] < flat - 1.5, entropy
+    assert spread["standardized"] > 10 * spread["raw"], spread
 
 
 def test_keypoint_summary_is_one_token_per_camera_that_moves_with_the_keypoints():

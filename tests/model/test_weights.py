@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -36,6 +37,30 @@ def test_save_load_round_trip(tmp_path):
     a = policy.sample_actions(obs, 2, 2, noise=noise, coarse_noise=coarse)["actions"]
     b = loaded.sample_actions(obs, 2, 2, noise=noise, coarse_noise=coarse)["actions"]
     torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_policy_saved_before_keypoint_heat_loads_with_raw_heatmaps(tmp_path):
+    """A config.json without vision.keypoint_heat was trained on raw heatmaps: loading it under today's
+    default (standardized) would silently change what its keypoints compute."""
+    torch.manual_seed(0)
+    base = tiny_config("ear_iar")
+    cfg = dataclasses.replace(base, vision=dataclasses.replace(base.vision, keypoints=4, keypoint_heat="raw"))
+    policy = ACoTPolicy(cfg)
+    out = save_policy(tmp_path / "policy", policy, cfg)
+    meta = json.loads((out / "config.json").read_text())
+    del meta["model"]["vision"]["keypoint_heat"]
+    (out / "config.json").write_text(json.dumps(meta))
+    loaded, loaded_cfg, _ = load_policy(out)
+    assert loaded_cfg == cfg and loaded_cfg.vision.keypoint_heat == "raw"
+    image = torch.rand(2, 3, cfg.image_size, cfg.image_size) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.vlm.vision.keypoints(image), policy.vlm.vision.keypoints(image))
+    # a policy saved today keeps the field as written
+    standardized = dataclasses.replace(
+        cfg, vision=dataclasses.replace(cfg.vision, keypoint_heat="standardized")
+    )
+    save_policy(tmp_path / "new", ACoTPolicy(standardized), standardized)
+    assert load_policy(tmp_path / "new")[1].vision.keypoint_heat == "standardized"
 
 
 def test_save_replaces_existing_directory_atomically(tmp_path):

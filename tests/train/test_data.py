@@ -203,6 +203,11 @@ def test_first_frame_inputs_are_the_episode_start_in_both_paths(parts, spec):
     )
     key, src = "observation.images.front_first", "observation.images.front"
     assert first_spec.features.input_image_features == (*spec.features.image_features, key)
+    # what the frame cache must hold: a first-frame input reads its stored camera, an unknown key nothing
+    wrist = "observation.images.wrist"
+    assert first_spec.features.sources([key]) == (src,)
+    assert first_spec.features.sources([key, wrist, "observation.images.other"]) == (src, wrist)
+    assert spec.features.sources([key]) == ()  # without first_frame_cameras, the key is not derived
     model3 = dataclasses.replace(model, image_keys=first_spec.features.input_image_features)
     cached = D.ChunkDataset(root, first_spec, model3, norm, table, frame_cache=cache, augment=None, seed=0)
     decoded = D.ChunkDataset(root, first_spec, model3, norm, table, frame_cache=None, augment=None, seed=0)
