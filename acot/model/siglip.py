@@ -124,6 +124,14 @@ class SpatialKeypoints(nn.Module):
     def coordinates(self, images: Tensor) -> Tensor:  # -> [b, K, 2] (y, x)
         return spatial_soft_argmax(self.heatmaps(images), self.log_temperature.exp())
 
+    def flatness(self, images: Tensor) -> Tensor:  # -> [b, K]
+        """Entropy of each keypoint's softmax over its map, over the entropy of a flat one: 1 means the
+        keypoint sits at the image centre whatever the image (the stuck state), ~0 one sharp peak."""
+        heat = self.heatmaps(images).flatten(2).float() * self.log_temperature.exp()  # [b, K, n]
+        log_weights = heat.log_softmax(dim=-1)
+        entropy = -(log_weights.exp() * log_weights).sum(dim=-1)
+        return entropy / math.log(heat.shape[-1])
+
 
 class KeypointTokens(SpatialKeypoints):
     """`tokens`: [b, 3, S, S] -> [b, K, width], each keypoint embedded from its (y, x) plus a learned

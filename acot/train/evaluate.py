@@ -13,6 +13,11 @@ future actions (no simulator). Reported over the valid (unpadded) steps and the 
                                               nearest progress (data.camera_partners), minus the real one: ~0
                                               means the policy ignores where the objects are (what a policy that
                                               can copy the robot's own state learns: see train.data.state_dropout)
+    val/keypoint_flatness                     with keypoint tokens (model.vision.keypoints): the mean entropy of
+                                              the keypoints' softmax over their heatmaps on the held-out images,
+                                              relative to a flat one; ~1 means they do not follow anything (raw
+                                              heatmaps in 3 of 4 `sim` seeds: 0.99 / 0.94 / 1.00, the good one
+                                              0.75; standardized ones 0.30)
 
 Every rank evaluates its share of the fixed validation frames; sums are all-reduced, so the numbers do not
 depend on the number of workers. Batches without ``partner_obs`` lend images within the batch (rolled by one).
@@ -47,6 +52,7 @@ _KEYS = (
         "tgt_mag",
     ),
     *("swap_flow", "swap_ref_flow", "swap_n"),
+    *("kp_flat", "kp_n"),
 )
 
 
@@ -79,6 +85,16 @@ def evaluate(
                 noise=batch["noise"],
                 coarse_noise=batch["coarse_noise"],
             )["actions"].float()
+            keypoints = policy.vlm.vision.keypoints
+            if keypoints is not None:
+                obs = batch["obs"]
+                for (
+                    camera,
+                    images,
+                ) in obs.images.items():  # absent cameras (masked) have no keypoints to judge
+                    present = obs.image_masks[camera]
+                    sums["kp_flat"] += keypoints.flatness(images[present]).mean(-1).sum().item()
+                    sums["kp_n"] += present.sum().item()
         for key in LOSS_KEYS:
             sums[key] += 0.0 if out[key] is None else out[key].item() * b
         sums["samples"] += b
@@ -111,6 +127,8 @@ def evaluate(
         metrics["val/gripper_accuracy"] = s["grip_ok"] / s["grip_n"]
     if s["swap_n"]:
         metrics["val/camera_reliance"] = (s["swap_flow"] - s["swap_ref_flow"]) / s["swap_n"]
+    if s["kp_n"]:
+        metrics["val/keypoint_flatness"] = s["kp_flat"] / s["kp_n"]
     return metrics
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -53,3 +55,37 @@ def test_camera_reliance_uses_the_partner_images_when_given(parts, spec):
     other = evaluate(policy, [{**batch, "partner_obs": lent["obs"]}], spec, norm, cfg, None)
     assert other["val/camera_reliance"] != 0.0
     assert other["val/action_flow"] == own["val/action_flow"]
+
+
+def test_keypoint_flatness_is_one_for_flat_heatmaps_and_lower_for_peaked_ones(dataset, spec):
+    """val/keypoint_flatness flags the stuck state (keypoints at the centre whatever the image), is absent
+    without keypoints and ignores masked cameras."""
+    root, stats = dataset
+    model = model_config_from_dict({**MODEL, "vision": {"keypoints": 4, "keypoint_channels": 8}})
+    norm = Normalizer.from_stats(load_stats(stats))
+    ds = D.ChunkDataset(
+        root, spec, model, norm, D.EpisodeTable.load(root), frame_cache=None, augment=None, seed=0
+    )
+    torch.manual_seed(0)
+    policy = ACoTPolicy(model).eval()
+    batch = D.Collate(model, seed=1, noise_draws=1)([ds[(f, i)] for i, f in enumerate([0, 35, 70])])
+    cfg = train_config()
+    fresh = evaluate(policy, [batch], spec, norm, cfg, None)["val/keypoint_flatness"]
+    assert 0.3 < fresh < 0.95  # standardized heatmaps start peaked (tests/model/test_policy.py)
+
+    keypoints = policy.vlm.vision.keypoints
+    images = batch["obs"].images[model.image_keys[0]]
+    expected = keypoints.flatness(images).mean().item()
+    one_camera = {
+        k: v if k == model.image_keys[0] else torch.zeros_like(v) for k, v in batch["obs"].image_masks.items()
+    }
+    masked = {**batch, "obs": dataclasses.replace(batch["obs"], image_masks=one_camera)}
+    assert evaluate(policy, [masked], spec, norm, cfg, None)["val/keypoint_flatness"] == pytest.approx(
+        expected
+    )
+
+    with torch.no_grad():  # constant heatmaps: every keypoint's softmax is flat
+        keypoints.features[-1].weight.zero_()
+    assert evaluate(policy, [batch], spec, norm, cfg, None)["val/keypoint_flatness"] == pytest.approx(1.0)
+    plain = ACoTPolicy(model_config_from_dict(MODEL)).eval()
+    assert "val/keypoint_flatness" not in evaluate(plain, [batch], spec, norm, cfg, None)
