@@ -93,8 +93,9 @@ def evaluate(
                     images,
                 ) in obs.images.items():  # absent cameras (masked) have no keypoints to judge
                     present = obs.image_masks[camera]
-                    sums["kp_flat"] += keypoints.flatness(images[present]).mean(-1).sum().item()
-                    sums["kp_n"] += present.sum().item()
+                    if present.any():
+                        sums["kp_flat"] += keypoints.flatness(images[present]).mean(-1).sum().item()
+                        sums["kp_n"] += present.sum().item()
         for key in LOSS_KEYS:
             sums[key] += 0.0 if out[key] is None else out[key].item() * b
         sums["samples"] += b

@@ -9,7 +9,6 @@ import pytest
 import torch
 from torch import nn
 
-from acot.model.config import VisionConfig
 from acot.model.policy import ACoTPolicy
 from acot.model.siglip import KeypointTokens, spatial_soft_argmax, standardize_heat
 from tests.model.helpers import VARIANTS, make_observation, make_targets, tiny_config
@@ -216,16 +215,9 @@ def test_standardized_keypoints_start_peaked_where_raw_ones_start_flat():
     images = torch.rand(16, 3, 64, 64) * 2 - 1
     spread, entropy = {}, {}
     for heat, temperature in [("raw", 1.0), ("standardized", 2.0)]:
-        cfg = VisionConfig(
-            patch_size=16,
-            width=32,
-            depth=1,
-            mlp_dim=32,
-            num_heads=2,
-            keypoints=8,
-            keypoint_channels=16,
-            keypoint_heat=heat,
-            keypoint_temperature=temperature,
+        vision = tiny_config("baseline").vision  # the conv net runs on any image size: 64 px, 32x32 maps
+        cfg = dataclasses.replace(
+            vision, keypoints=8, keypoint_channels=16, keypoint_heat=heat, keypoint_temperature=temperature
         )
         keypoints = KeypointTokens(cfg)
         assert keypoints.log_temperature.exp().item() == pytest.approx(temperature)
