@@ -105,14 +105,15 @@ class VisionConfig:
     # How the keypoints enter the tower (acot/model/siglip.py): `tokens`, one per keypoint (K per camera);
     # `summary`, one token per camera embedding all 2K coordinates.
     keypoint_readout: str = "tokens"
-    # What the spatial softmax of each keypoint sees (acot/model/siglip.py): `standardized`, each heatmap
-    # shifted and scaled to zero mean and unit variance over its pixels, so softmax(temperature * map) starts
-    # peaked whatever the net's output scale; `raw`, the maps as the net gives them (Levine et al.), which at
-    # initialisation are nearly flat over 32x32 positions and, in 3 of 4 `sim` seeds, stayed so (README).
-    keypoint_heat: str = "standardized"
-    # The softmax temperature at initialisation (learned after). 2 on a standardized map: entropy ~log(n) - 2,
-    # the sharpness the good `raw` seed reached by itself. `raw` runs before this option used 1.
-    keypoint_temperature: float = 2.0
+    # What the spatial softmax of each keypoint sees (acot/model/siglip.py): `raw`, the maps as the net gives
+    # them (Levine et al.), nearly flat over 32x32 positions at initialisation and, in 3 of 4 `sim` seeds,
+    # to the end; `standardized`, each map shifted and scaled to zero mean and unit variance over its pixels,
+    # so softmax(temperature * map) starts peaked whatever the net's scale. Over three `sim` seeds the two
+    # scored the same mean (README, "Keypoints that never moved"), so `raw`, the measured recipe, stays.
+    keypoint_heat: str = "raw"
+    # The softmax temperature at initialisation (learned after): 1 for raw maps; 2 on standardized ones gives
+    # entropy ~log(n) - 2, the sharpness the best raw seed reached by itself.
+    keypoint_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         _check_choice("vision.stem", self.stem, VISION_STEMS)

@@ -100,7 +100,8 @@ class SpatialKeypoints(nn.Module):
     A softmax over 1024 positions of small logits is nearly flat: every keypoint sits near the image centre
     and each logit's gradient is scaled by its ~1/1024 weight, so a net that starts so can stay so (three of
     four `sim` seeds did, README). `VisionConfig.keypoint_heat=standardized` fixes the maps' contrast
-    instead: the net chooses where each map is high, the temperature alone how sharp it is.
+    instead: the net chooses where each map is high, the temperature alone how sharp it is (same suite mean
+    over three seeds, less spread; `raw` stays the default).
     """
 
     def __init__(self, cfg: VisionConfig):

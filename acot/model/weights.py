@@ -104,7 +104,8 @@ def _upgrade(model: dict[str, Any]) -> dict[str, Any]:
     """Fields added to ModelConfig after a policy was saved, set to what that policy was trained with."""
     vision = model.get("vision")
     if isinstance(vision, dict) and "keypoint_heat" not in vision:
-        # written before vision.keypoint_heat existed: its keypoints were trained on raw heatmaps
+        # written before vision.keypoint_heat existed: its keypoints were trained on raw heatmaps (the default
+        # today too; explicit, so that a change of default cannot change what an old policy computes)
         model = {**model, "vision": {**vision, "keypoint_heat": "raw"}}
     return model
 

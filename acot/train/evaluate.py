@@ -16,8 +16,8 @@ future actions (no simulator). Reported over the valid (unpadded) steps and the 
     val/keypoint_flatness                     with keypoint tokens (model.vision.keypoints): the mean entropy of
                                               the keypoints' softmax over their heatmaps on the held-out images,
                                               relative to a flat one; ~1 means they do not follow anything (raw
-                                              heatmaps in 3 of 4 `sim` seeds: 0.99 / 0.94 / 1.00, the good one
-                                              0.75; standardized ones 0.30)
+                                              heatmaps in 3 of 4 `sim` seeds: 0.99 / 0.94 / 1.00, the best one
+                                              0.75; standardized ones 0.30-0.69)
 
 Every rank evaluates its share of the fixed validation frames; sums are all-reduced, so the numbers do not
 depend on the number of workers. Batches without ``partner_obs`` lend images within the batch (rolled by one).

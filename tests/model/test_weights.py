@@ -11,7 +11,7 @@ from safetensors.torch import save_file
 
 from acot.model.config import ModelConfig, model_config_to_dict
 from acot.model.policy import ACoTPolicy
-from acot.model.weights import init_from_pi05, load_policy, save_policy
+from acot.model.weights import _upgrade, init_from_pi05, load_policy, save_policy
 from tests.model.helpers import make_observation, tiny_config
 
 
@@ -40,8 +40,8 @@ def test_save_load_round_trip(tmp_path):
 
 
 def test_policy_saved_before_keypoint_heat_loads_with_raw_heatmaps(tmp_path):
-    """A config.json without vision.keypoint_heat was trained on raw heatmaps: loading it under today's
-    default (standardized) would silently change what its keypoints compute."""
+    """A config.json without vision.keypoint_heat was trained on raw heatmaps: it must load as raw whatever
+    the default (raw today), or a change of default would silently change what its keypoints compute."""
     torch.manual_seed(0)
     base = tiny_config("ear_iar")
     cfg = dataclasses.replace(base, vision=dataclasses.replace(base.vision, keypoints=4, keypoint_heat="raw"))
@@ -61,6 +61,11 @@ def test_policy_saved_before_keypoint_heat_loads_with_raw_heatmaps(tmp_path):
     )
     save_policy(tmp_path / "new", ACoTPolicy(standardized), standardized)
     assert load_policy(tmp_path / "new")[1].vision.keypoint_heat == "standardized"
+    # the upgrade is explicit, not the default showing through
+    assert _upgrade({"vision": {"keypoints": 4}})["vision"]["keypoint_heat"] == "raw"
+    assert (
+        _upgrade({"vision": {"keypoint_heat": "standardized"}})["vision"]["keypoint_heat"] == "standardized"
+    )
 
 
 def test_save_replaces_existing_directory_atomically(tmp_path):

@@ -61,7 +61,13 @@ def test_keypoint_flatness_is_one_for_flat_heatmaps_and_lower_for_peaked_ones(da
     """val/keypoint_flatness flags the stuck state (keypoints at the centre whatever the image), is absent
     without keypoints and ignores masked cameras."""
     root, stats = dataset
-    model = model_config_from_dict({**MODEL, "vision": {"keypoints": 4, "keypoint_channels": 8}})
+    vision = {
+        "keypoints": 4,
+        "keypoint_channels": 8,
+        "keypoint_heat": "standardized",
+        "keypoint_temperature": 2.0,
+    }
+    model = model_config_from_dict({**MODEL, "vision": vision})
     norm = Normalizer.from_stats(load_stats(stats))
     ds = D.ChunkDataset(
         root, spec, model, norm, D.EpisodeTable.load(root), frame_cache=None, augment=None, seed=0
@@ -72,6 +78,9 @@ def test_keypoint_flatness_is_one_for_flat_heatmaps_and_lower_for_peaked_ones(da
     cfg = train_config()
     fresh = evaluate(policy, [batch], spec, norm, cfg, None)["val/keypoint_flatness"]
     assert 0.3 < fresh < 0.95  # standardized heatmaps start peaked (tests/model/test_policy.py)
+    raw = model_config_from_dict({**MODEL, "vision": {"keypoints": 4, "keypoint_channels": 8}})
+    assert raw.vision.keypoint_heat == "raw"  # the default: a fresh raw net's keypoints are flat
+    assert evaluate(ACoTPolicy(raw).eval(), [batch], spec, norm, cfg, None)["val/keypoint_flatness"] > 0.95
 
     keypoints = policy.vlm.vision.keypoints
     images = batch["obs"].images[model.image_keys[0]]
