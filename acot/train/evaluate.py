@@ -88,11 +88,8 @@ def evaluate(
             keypoints = policy.vlm.vision.keypoints
             if keypoints is not None:
                 obs = batch["obs"]
-                for (
-                    camera,
-                    images,
-                ) in obs.images.items():  # absent cameras (masked) have no keypoints to judge
-                    present = obs.image_masks[camera]
+                for camera, images in obs.images.items():
+                    present = obs.image_masks[camera]  # absent (masked) cameras have no keypoints to judge
                     if present.any():
                         sums["kp_flat"] += keypoints.flatness(images[present]).mean(-1).sum().item()
                         sums["kp_n"] += present.sum().item()
