@@ -4,8 +4,8 @@
         [--benchmark sim] [--val-fraction 0.1] [--seed 0] [--by-distance 0,3,6,10,15,30] \
         [--out metrics/env_state_error.json] [the benchmark overrides the run was trained with]
 
-For a policy trained with `model.aux.kind=env_state` or `env_state_token` (acot/model/aux.py) on a dataset that
-has `observation.environment_state` (E; on `sim` each moved object's offset from the gripper, 3 numbers per
+For a policy trained with `model.aux.kind=env_state`, `env_state_guide` or `env_state_token` (acot/model/aux.py)
+on a dataset that has `observation.environment_state` (E; on `sim` each moved object's offset from the gripper, 3 numbers per
 object slot), runs every frame of the held-out episodes (the training run's split: pass its
 `train.data.val_fraction` and `train.seed`) through the prefix and the readout, un-normalises the prediction,
 and reports the RMSE per E dimension, per task, in the dataset's units x `--scale` (100: metres -> cm). Rows

@@ -13,8 +13,14 @@ components supervise it directly:
                       one more token (after the state token): a learned state estimator that the policy
                       conditions on at inference, when E itself is unknown; `aux.teacher_forcing` of the
                       training samples get the true E in that token instead
+    env_state_guide   `env_state`'s head, whose estimate (detached, + `aux.feed_noise` Gaussian noise in
+                      training) is also an input of the suffix: added to every noisy-action and EAR token and
+                      to their adaRMS conditions (EstimateFeed), at inference too. The prefix K/V encode the
+                      positions well where the action expert, attending over ~100 prefix tokens, may not use
+                      them (README: camera reliance ~0 in the bad seeds); given E itself as an input the same
+                      model solves the suite
 
-Both add ``aux.weight`` * the mean squared error of the normalised E to the loss. Inference, export and
+All add ``aux.weight`` * the mean squared error of the normalised E to the loss. Inference, export and
 serving never need E.
 """
 
@@ -94,6 +100,39 @@ class StateEstimator(nn.Module):
         return estimate, self.token_proj(fed)[:, None, :]
 
 
+class EstimateFeed(nn.Module):
+    """`env_state_guide`, in the suffix: the head's estimate [b, e] -> an additive term of every token of the
+    action stream and of the EAR stream, and of each stream's adaRMS condition (FiLM-like, as diffusion
+    policies condition on observations). The EAR needs it as much as the action expert: training hands the
+    action expert the true coarse trajectory (Z_ex, teacher forcing), so at inference the positions reach the
+    actions mostly through the EAR's own sample."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.noise = cfg.aux.feed_noise
+        widths = {"action": cfg.action_expert.width}
+        if cfg.uses_ear:
+            widths["ear"] = cfg.ear_expert.width
+        self.to_tokens = nn.ModuleDict({name: nn.Linear(cfg.aux.dim, w) for name, w in widths.items()})
+        self.to_cond = nn.ModuleDict({name: nn.Linear(cfg.aux.dim, w) for name, w in widths.items()})
+
+    def prepare(self, estimate: Tensor) -> Tensor:  # [b, e] -> [b, e]
+        # Detached: the head learns E from its own loss only, so the flow losses cannot trade the estimate's
+        # accuracy for a shortcut. The noise stands for the gap between the estimate on training frames and on
+        # unseen ones (held-out aux MSE ~2x the training one, README), which closed loop always meets.
+        fed = estimate.detach()
+        if self.training and self.noise > 0:
+            fed = fed + self.noise * torch.randn_like(fed)
+        return fed
+
+    def forward(self, stream: str, tokens: Tensor, cond: Tensor, fed: Tensor) -> tuple[Tensor, Tensor]:
+        """tokens [n, m, w], cond [n, w], fed [n, e] (rows aligned with the tokens') -> (tokens, cond)."""
+        return (
+            tokens + self.to_tokens[stream](fed).to(tokens.dtype)[:, None, :],
+            cond + self.to_cond[stream](fed).to(cond.dtype),
+        )
+
+
 class PrefixEstimate(nn.Module):
     """`env_state_token`'s loss side: the estimate the VLM's StateEstimator already put in the prefix."""
 
@@ -105,6 +144,7 @@ class PrefixEstimate(nn.Module):
 AUX_HEADS: dict[str, Callable[[ModelConfig], nn.Module]] = {
     "env_state": EnvStateHead,
     "env_state_token": lambda cfg: PrefixEstimate(),
+    "env_state_guide": EnvStateHead,
 }
 
 
@@ -116,6 +156,11 @@ def build_aux(cfg: ModelConfig) -> nn.Module | None:
 def build_estimator(cfg: ModelConfig) -> StateEstimator | None:
     """The inference-side component, in the VLM: only `env_state_token` conditions the policy on E."""
     return StateEstimator(cfg) if cfg.aux.kind == "env_state_token" else None
+
+
+def build_feed(cfg: ModelConfig) -> EstimateFeed | None:
+    """The suffix side: only `env_state_guide` feeds the head's estimate to the action and EAR tokens."""
+    return EstimateFeed(cfg) if cfg.aux.kind == "env_state_guide" else None
 
 
 def aux_loss(prediction: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:

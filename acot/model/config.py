@@ -22,7 +22,7 @@ KEYPOINT_HEATS = ("standardized", "raw")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
-AUX_KINDS = ("none", "env_state", "env_state_token")
+AUX_KINDS = ("none", "env_state", "env_state_token", "env_state_guide")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
@@ -240,7 +240,8 @@ class FlowConfig:
 class AuxConfig:
     """Environment-state targets (acot/model/aux.py): `env_state` regresses the dataset's
     observation.environment_state (privileged simulator state, `dim` wide) from the prefix K/V (training
-    only); `env_state_token` estimates it from the image tokens and feeds the estimate as a prefix token."""
+    only); `env_state_token` estimates it from the image tokens and feeds the estimate as a prefix token;
+    `env_state_guide` regresses it like `env_state` and feeds the estimate to the action expert."""
 
     kind: str = "none"
     dim: int = 0  # width of observation.environment_state (the benchmark's spec.features.env_state_dim)
@@ -251,6 +252,9 @@ class AuxConfig:
     # env_state_token: fraction of training samples whose token carries the true E instead of the estimate,
     # so the policy learns to rely on the token as it would on a sensor (inference always uses the estimate)
     teacher_forcing: float = 0.0
+    # env_state_guide: std of the Gaussian noise added to the fed estimate in training (normalised units; z-score
+    # 0.3 is ~1 cm of the sim object offsets, the estimate's train-to-held-out gap)
+    feed_noise: float = 0.0
 
     def __post_init__(self) -> None:
         _check_choice("aux.kind", self.kind, AUX_KINDS)
@@ -275,6 +279,13 @@ class AuxConfig:
             raise ValueError(
                 f"aux.teacher_forcing={self.teacher_forcing} needs aux.kind=env_state_token (only that kind feeds "
                 f"an estimate token to force); got aux.kind={self.kind!r}."
+            )
+        if not (isinstance(self.feed_noise, (int, float)) and self.feed_noise >= 0):
+            raise ValueError(f"aux.feed_noise must be a number >= 0, got {self.feed_noise!r}.")
+        if self.feed_noise > 0 and self.kind != "env_state_guide":
+            raise ValueError(
+                f"aux.feed_noise={self.feed_noise} needs aux.kind=env_state_guide (only that kind feeds its estimate "
+                f"to the action expert); got aux.kind={self.kind!r}."
             )
 
 

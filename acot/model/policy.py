@@ -9,7 +9,8 @@ Legend (paper -> code):
     Z_im, implicit guidance           guides["implicit"] = iar(cache)          [b, L, w_act]
     AGP, action-guided prediction     self.guidance (NoGuidance / SingleGuidance / DualGuidance)
     (ours) environment-state target   self.aux (None / EnvStateHead / PrefixEstimate) and, for
-                                      env_state_token, self.vlm.estimator: env_state [b, e] (aux.py)
+                                      env_state_token, self.vlm.estimator: env_state [b, e] (aux.py);
+                                      for env_state_guide, self.feed: the estimate into the suffix streams
     action chunk a, horizon H         actions [b, H, a], cfg.action_horizon
     flow time t (t=1 noise)           t [b]; x_t = t * noise + (1 - t) * x, u = noise - x
 
@@ -28,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from acot.model.agp import build_guidance
-from acot.model.aux import aux_loss, build_aux
+from acot.model.aux import aux_loss, build_aux, build_feed
 from acot.model.config import ModelConfig
 from acot.model.ear import ExplicitActionReasoner
 from acot.model.flow import FlowHead, euler_sample, interpolate, sample_time
@@ -57,6 +58,7 @@ class ACoTPolicy(nn.Module):
         self.iar = ImplicitActionReasoner(cfg) if cfg.uses_iar else None
         self.guidance = build_guidance(cfg)
         self.aux = build_aux(cfg)
+        self.feed = build_feed(cfg)
         self._init_weights()
         apply_freeze(self, cfg.freeze)
 
@@ -93,6 +95,8 @@ class ACoTPolicy(nn.Module):
             parts["glue"].append(self.iar)
         if self.aux is not None:
             parts.setdefault("aux", []).append(self.aux)
+        if self.feed is not None:
+            parts["aux"].append(self.feed)
         return parts
 
     # -----------------------------------------------------------------------------------------------------
@@ -123,8 +127,12 @@ class ACoTPolicy(nn.Module):
         )
 
     def action_stream(self, x_t: Tensor, t: Tensor, guides: dict[str, Tensor]) -> Stream:
-        tokens, cond = self.action_head.embed(x_t, t)  # [b, H, w], [b, w]
+        tokens, cond = self.fed("action", self.action_head.embed(x_t, t), guides)  # [b, H, w], [b, w]
         return self.guidance(tokens, guides), cond
+
+    def fed(self, name: str, stream: Stream, guides: dict[str, Tensor]) -> Stream:
+        """A suffix stream with the estimated environment state added (env_state_guide), else as is."""
+        return stream if self.feed is None else self.feed(name, *stream, guides["env_state"])
 
     # -----------------------------------------------------------------------------------------------------
     # Training
@@ -156,7 +164,10 @@ class ACoTPolicy(nn.Module):
             guides["implicit"] = self.iar(cache, prefix.mask)  # once per observation, before repeating
         aux = (None, None)
         if self.aux is not None:
-            aux = aux_loss(self.aux(prefix.estimate, cache, prefix.mask), env_state)
+            estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
+            aux = aux_loss(estimate, env_state)
+            if self.feed is not None:
+                guides["env_state"] = self.feed.prepare(estimate)
 
         prefix_mask = prefix.mask
         if noise_draws > 1:  # k flow samples per observation share its prefix pass (rows observation-major)
@@ -178,7 +189,7 @@ class ACoTPolicy(nn.Module):
         if self.ear is not None:
             coarse_noise = torch.randn_like(coarse_actions) if coarse_noise is None else coarse_noise
             coarse_t, coarse_u = interpolate(coarse_actions, coarse_noise, t)
-            streams[self.ear.stream] = self.ear.head.embed(coarse_t, t)
+            streams[self.ear.stream] = self.fed(self.ear.stream, self.ear.head.embed(coarse_t, t), guides)
             guides["explicit"] = self.ear.guide(coarse_actions)  # teacher forcing with the ground truth
         streams["action"] = self.action_stream(x_t, t, guides)
         hidden = self.run_suffix(streams, cache, prefix_mask)
@@ -262,13 +273,17 @@ class ACoTPolicy(nn.Module):
         out: dict[str, Tensor] = {}
         if self.iar is not None:
             guides["implicit"] = self.iar(cache, prefix.mask)
+        if self.feed is not None:
+            guides["env_state"] = self.feed.prepare(self.aux(prefix.estimate, cache, prefix.mask))
         if self.ear is not None:
             head, stream = self.ear.head, self.ear.stream
             if coarse_noise is None:
                 coarse_noise = torch.randn(b, cfg.ref_horizon, cfg.action_dim, device=device)
 
             def coarse_velocity(x: Tensor, t: Tensor) -> Tensor:
-                hidden = self.run_suffix({stream: head.embed(x, t)}, cache, prefix.mask)
+                hidden = self.run_suffix(
+                    {stream: self.fed(stream, head.embed(x, t), guides)}, cache, prefix.mask
+                )
                 return head.velocity(hidden[stream])
 
             out["coarse_actions"] = euler_sample(coarse_velocity, coarse_noise, ear_steps)

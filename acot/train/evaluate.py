@@ -12,7 +12,12 @@ future actions (no simulator). Reported over the valid (unpadded) steps and the 
                                               held-out frame of the same task from another episode, at the
                                               nearest progress (data.camera_partners), minus the real one: ~0
                                               means the policy ignores where the objects are (what a policy that
-                                              can copy the robot's own state learns: see train.data.state_dropout)
+                                              can copy the robot's own state learns: see train.data.state_dropout).
+                                              The action expert is handed the true coarse trajectory here (Z_ex,
+                                              teacher forcing), so with the EAR this can be ~0 while the actions
+                                              still follow the cameras through the EAR's sample at inference:
+    val/ear_camera_reliance                   the same for the EAR's flow loss (with an EAR), which nothing
+                                              hands the answer
     val/keypoint_flatness                     with keypoint tokens (model.vision.keypoints): the mean entropy of
                                               the keypoints' softmax over their heatmaps on the held-out images,
                                               relative to a flat one; ~1 means they do not follow anything (raw
@@ -51,7 +56,7 @@ _KEYS = (
         "mag",
         "tgt_mag",
     ),
-    *("swap_flow", "swap_ref_flow", "swap_n"),
+    *("swap_flow", "swap_ref_flow", "swap_n", "swap_ear", "swap_ref_ear"),
     *("kp_flat", "kp_n"),
 )
 
@@ -77,6 +82,9 @@ def evaluate(
                 swapped = fixed_draw_loss(policy, batch, _swap_cameras(batch["obs"], partner))
                 sums["swap_flow"] += swapped["action_flow"].item() * b
                 sums["swap_ref_flow"] += out["action_flow"].item() * b
+                if out["ear_flow"] is not None:
+                    sums["swap_ear"] += swapped["ear_flow"].item() * b
+                    sums["swap_ref_ear"] += out["ear_flow"].item() * b
                 sums["swap_n"] += b
             pred = policy.sample_actions(
                 batch["obs"],
@@ -125,6 +133,8 @@ def evaluate(
         metrics["val/gripper_accuracy"] = s["grip_ok"] / s["grip_n"]
     if s["swap_n"]:
         metrics["val/camera_reliance"] = (s["swap_flow"] - s["swap_ref_flow"]) / s["swap_n"]
+        if policy.ear is not None:
+            metrics["val/ear_camera_reliance"] = (s["swap_ear"] - s["swap_ref_ear"]) / s["swap_n"]
     if s["kp_n"]:
         metrics["val/keypoint_flatness"] = s["kp_flat"] / s["kp_n"]
     return metrics

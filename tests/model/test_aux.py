@@ -79,7 +79,7 @@ def test_the_target_trains_the_vision_tower_and_llm_but_not_inference():
     )
 
 
-@pytest.mark.parametrize("kind", ["env_state", "env_state_token"])
+@pytest.mark.parametrize("kind", ["env_state", "env_state_token", "env_state_guide"])
 def test_a_target_the_images_determine_is_learnt(kind):
     """Each sample's front camera is dimmed by its own factor: the head must read that factor back out."""
     torch.manual_seed(0)
@@ -161,6 +161,62 @@ def test_teacher_forcing_puts_the_true_state_in_the_forced_samples_tokens():
     assert not torch.allclose(a[forced], b[forced])
 
 
+def guide_policy(variant: str = "ear_iar", noise: float = 0.0) -> ACoTPolicy:
+    torch.manual_seed(0)
+    return ACoTPolicy(tiny_config(variant, aux=AuxConfig(kind="env_state_guide", dim=DIM, feed_noise=noise)))
+
+
+def test_the_guide_estimate_is_added_to_the_action_and_ear_streams():
+    policy = guide_policy().eval()
+    obs = make_observation(policy.cfg, batch=3)
+    prefix, cache = policy.encode_prefix(obs)
+    estimate = policy.aux(prefix.estimate, cache, prefix.mask)  # [b, e], the env_state head's readout
+    feed = policy.feed
+    assert torch.equal(feed.prepare(estimate), estimate)  # no noise outside training
+    for name, head in (("action", policy.action_head), ("ear", policy.ear.head)):
+        x, t = torch.randn(3, 4, policy.cfg.action_dim), torch.rand(3)
+        tokens, cond = head.embed(x, t)
+        got_tokens, got_cond = policy.fed(name, (tokens, cond), {"env_state": estimate})
+        lin_t, lin_c = feed.to_tokens[name], feed.to_cond[name]
+        torch.testing.assert_close(got_tokens, tokens + (estimate @ lin_t.weight.T + lin_t.bias)[:, None])
+        torch.testing.assert_close(got_cond, cond + estimate @ lin_c.weight.T + lin_c.bias)
+    # Both samplers read it: shifting the estimate's readout moves the coarse trajectory and the actions.
+    noise = torch.randn(3, policy.cfg.action_horizon, policy.cfg.action_dim)
+    coarse_noise = torch.randn(3, policy.cfg.ref_horizon, policy.cfg.action_dim)
+    before = policy.sample_actions(obs, 2, 2, noise=noise, coarse_noise=coarse_noise)
+    with torch.no_grad():
+        policy.aux.readout[-1].bias.add_(1.0)
+    after = policy.sample_actions(obs, 2, 2, noise=noise, coarse_noise=coarse_noise)
+    for key in ("coarse_actions", "actions"):
+        assert not torch.allclose(before[key], after[key]), key
+    assert feed in policy.components()["aux"]
+
+
+@pytest.mark.parametrize("variant", ["baseline", "ear", "iar", "ear_iar"])
+def test_the_flow_losses_do_not_train_the_guide_estimate(variant):
+    policy = guide_policy(variant, noise=0.3)
+    obs = make_observation(policy.cfg, batch=2)
+    out = policy.compute_loss(
+        obs, *make_targets(policy.cfg, batch=2), noise_draws=2, env_state=torch.randn(2, DIM)
+    )
+    flow = out["action_flow"] + (0 if out["ear_flow"] is None else out["ear_flow"])
+    flow.backward(retain_graph=True)
+    # The estimate is detached where it is fed: only its own loss shapes the head ...
+    assert all(p.grad is None or not p.grad.any() for p in policy.aux.parameters())
+    assert policy.feed.to_tokens["action"].weight.grad.abs().sum() > 0  # ... while the flow trains its use
+    out["aux"].backward()
+    assert any(p.grad is not None and p.grad.any() for p in policy.aux.parameters())
+
+
+def test_the_guide_feed_noise_is_drawn_in_training_only():
+    feed = guide_policy(noise=0.3).feed
+    estimate = torch.zeros(20000, DIM)
+    fed = feed.train().prepare(estimate)
+    assert abs(fed.std().item() - 0.3) < 0.01 and abs(fed.mean().item()) < 0.01
+    assert torch.equal(feed.eval().prepare(estimate), estimate)
+    assert guide_policy("baseline").feed.to_tokens.keys() == {"action"}  # no EAR stream to feed
+
+
 def test_errors_name_the_fix():
     with pytest.raises(ValueError, match="aux.dim"):
         AuxConfig(kind="env_state")
@@ -172,6 +228,10 @@ def test_errors_name_the_fix():
         AuxConfig(kind="env_state", dim=3, teacher_forcing=0.5)
     with pytest.raises(ValueError, match=r"\[0, 1\)"):
         AuxConfig(kind="env_state_token", dim=3, teacher_forcing=1.0)
+    with pytest.raises(ValueError, match="needs aux.kind=env_state_guide"):
+        AuxConfig(kind="env_state", dim=3, feed_noise=0.3)
+    with pytest.raises(ValueError, match=">= 0"):
+        AuxConfig(kind="env_state_guide", dim=3, feed_noise=-0.1)
     cfg = aux_config()
     policy = ACoTPolicy(cfg)
     obs = make_observation(cfg, batch=2)

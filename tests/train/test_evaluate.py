@@ -35,12 +35,14 @@ def test_camera_reliance_is_zero_exactly_when_images_cannot_reach_the_actions(pa
 
     metrics = evaluate(policy, batches, spec, norm, cfg, None)
     assert metrics["val/camera_reliance"] != 0.0  # random weights: the images move the loss (a little)
+    assert metrics["val/ear_camera_reliance"] != 0.0  # and the EAR's
 
     with torch.no_grad():  # no path from the pixels to the prefix: swapping images changes nothing
         policy.vlm.projector.weight.zero_()
         policy.vlm.projector.bias.zero_()
     blind = evaluate(policy, batches, spec, norm, cfg, None)
     assert blind["val/camera_reliance"] == 0.0
+    assert blind["val/ear_camera_reliance"] == 0.0
     assert blind["val/action_flow"] > 0
 
 
