@@ -15,10 +15,10 @@ components supervise it directly:
                       training samples get the true E in that token instead
     env_state_guide   `env_state`'s head, whose estimate (detached, + `aux.feed_noise` Gaussian noise in
                       training) is also an input of the suffix: added to every noisy-action and EAR token and
-                      to their adaRMS conditions (EstimateFeed), at inference too. The prefix K/V encode the
-                      positions well where the action expert, attending over ~100 prefix tokens, may not use
-                      them (README: camera reliance ~0 in the bad seeds); given E itself as an input the same
-                      model solves the suite
+                      to their adaRMS conditions (EstimateFeed), at inference too; `aux.feed_source=truth`
+                      trains on the true E (+ the noise) instead. The prefix K/V encode the positions well
+                      where the suffix, attending over ~100 prefix tokens, may not use them (README: camera
+                      reliance ~0 in the bad seeds); given E itself as an input the same model solves the suite
 
 All add ``aux.weight`` * the mean squared error of the normalised E to the loss. Inference, export and
 serving never need E.
@@ -109,14 +109,18 @@ class EstimateFeed(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.noise = cfg.aux.feed_noise
+        self.noise, self.source = cfg.aux.feed_noise, cfg.aux.feed_source
         widths = {"action": cfg.action_expert.width}
         if cfg.uses_ear:
             widths["ear"] = cfg.ear_expert.width
         self.to_tokens = nn.ModuleDict({name: nn.Linear(cfg.aux.dim, w) for name, w in widths.items()})
         self.to_cond = nn.ModuleDict({name: nn.Linear(cfg.aux.dim, w) for name, w in widths.items()})
 
-    def prepare(self, estimate: Tensor) -> Tensor:  # [b, e] -> [b, e]
+    def prepare(self, estimate: Tensor, truth: Tensor | None = None) -> Tensor:  # [b, e] -> [b, e]
+        """What the streams read: the estimate, or in training with feed_source=truth the true E [b, e]."""
+        if self.training and self.source == "truth":
+            assert truth is not None, "feed_source=truth trains on the true environment state"
+            estimate = truth.to(estimate.dtype)
         # Detached: the head learns E from its own loss only, so the flow losses cannot trade the estimate's
         # accuracy for a shortcut. The noise stands for the gap between the estimate on training frames and on
         # unseen ones (held-out aux MSE ~2x the training one, README), which closed loop always meets.

@@ -23,6 +23,7 @@ EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
 AUX_KINDS = ("none", "env_state", "env_state_token", "env_state_guide")
+FEED_SOURCES = ("estimate", "truth")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
@@ -255,6 +256,9 @@ class AuxConfig:
     # env_state_guide: std of the Gaussian noise added to the fed estimate in training (normalised units; z-score
     # 0.3 is ~1 cm of the sim object offsets, the estimate's train-to-held-out gap)
     feed_noise: float = 0.0
+    # env_state_guide: what training feeds (+ the noise): the head's `estimate`, or the true E (`truth`), so the
+    # input is informative from the first step; inference always feeds the estimate
+    feed_source: str = "estimate"
 
     def __post_init__(self) -> None:
         _check_choice("aux.kind", self.kind, AUX_KINDS)
@@ -282,6 +286,11 @@ class AuxConfig:
             )
         if not (isinstance(self.feed_noise, (int, float)) and self.feed_noise >= 0):
             raise ValueError(f"aux.feed_noise must be a number >= 0, got {self.feed_noise!r}.")
+        _check_choice("aux.feed_source", self.feed_source, FEED_SOURCES)
+        if self.feed_source != "estimate" and self.kind != "env_state_guide":
+            raise ValueError(
+                f"aux.feed_source={self.feed_source!r} needs aux.kind=env_state_guide; got aux.kind={self.kind!r}."
+            )
         if self.feed_noise > 0 and self.kind != "env_state_guide":
             raise ValueError(
                 f"aux.feed_noise={self.feed_noise} needs aux.kind=env_state_guide (only that kind feeds its estimate "

@@ -167,7 +167,7 @@ class ACoTPolicy(nn.Module):
             estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
             aux = aux_loss(estimate, env_state)
             if self.feed is not None:
-                guides["env_state"] = self.feed.prepare(estimate)
+                guides["env_state"] = self.feed.prepare(estimate, env_state)
 
         prefix_mask = prefix.mask
         if noise_draws > 1:  # k flow samples per observation share its prefix pass (rows observation-major)

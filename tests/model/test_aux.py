@@ -217,6 +217,25 @@ def test_the_guide_feed_noise_is_drawn_in_training_only():
     assert guide_policy("baseline").feed.to_tokens.keys() == {"action"}  # no EAR stream to feed
 
 
+def test_feed_source_truth_trains_on_the_true_state_and_infers_from_the_estimate():
+    torch.manual_seed(0)
+    cfg = tiny_config("ear_iar", aux=AuxConfig(kind="env_state_guide", dim=DIM, feed_source="truth"))
+    policy = ACoTPolicy(cfg)
+    obs = make_observation(cfg, batch=3)
+    actions, coarse = make_targets(cfg, batch=3)
+    draws = dict(noise=torch.randn(3, *actions.shape[1:]), coarse_noise=torch.randn(3, *coarse.shape[1:]))
+    draws["time"] = torch.rand(3)
+
+    def flows(env_state):
+        out = policy.compute_loss(obs, actions, coarse, env_state=env_state, **draws)
+        return out["action_flow"], out["ear_flow"]
+
+    first, second = torch.randn(3, DIM), torch.randn(3, DIM)
+    assert all(a != b for a, b in zip(flows(first), flows(second)))  # training reads E itself
+    policy.eval()  # validation and inference read the estimate: E only enters the aux loss
+    assert flows(first) == flows(second)
+
+
 def test_errors_name_the_fix():
     with pytest.raises(ValueError, match="aux.dim"):
         AuxConfig(kind="env_state")
@@ -232,6 +251,10 @@ def test_errors_name_the_fix():
         AuxConfig(kind="env_state", dim=3, feed_noise=0.3)
     with pytest.raises(ValueError, match=">= 0"):
         AuxConfig(kind="env_state_guide", dim=3, feed_noise=-0.1)
+    with pytest.raises(ValueError, match="needs aux.kind=env_state_guide"):
+        AuxConfig(kind="env_state", dim=3, feed_source="truth")
+    with pytest.raises(ValueError, match="feed_source"):
+        AuxConfig(kind="env_state_guide", dim=3, feed_source="oracle")
     cfg = aux_config()
     policy = ACoTPolicy(cfg)
     obs = make_observation(cfg, batch=2)
