@@ -45,13 +45,20 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     benchmark's DatasetSpec (and the state width from its statistics). An explicit `model.<field>=` override
     that disagrees with the benchmark is an error rather than a silent mismatch between data and model.
     A benchmark's own `model:` section (e.g. `sim`'s environment-state target) sits under the preset's and the
-    command line's `model.*` values, so `+model.aux.kind=none` still turns it off.
+    command line's `model.*` values, so `+model.aux.kind=none` still turns it off (a different `aux.kind` from
+    the command line drops the benchmark's whole `aux` section).
     The cameras default to the benchmark's inputs (a third camera is not silently dropped; first-frame inputs
     included); `model.image_keys=` may still pick a subset.
     """
     from acot.model.config import model_config_from_dict
 
-    node = plain(OmegaConf.merge(plain(cfg.benchmark.get("model")) or {}, plain(cfg.model)))
+    bench, line = plain(cfg.benchmark.get("model")) or {}, plain(cfg.model) or {}
+    line_kind = (line.get("aux") or {}).get("kind")
+    if line_kind is not None and line_kind != (bench.get("aux") or {}).get("kind"):
+        # the benchmark's aux settings belong to its kind (sim's feed_source / feed_noise to env_state_guide):
+        # another kind from the command line starts from that kind's defaults
+        bench = {k: v for k, v in bench.items() if k != "aux"}
+    node = plain(OmegaConf.merge(bench, line))
     derived = {
         "action_dim": spec.action_space.dim,
         "action_horizon": spec.chunk.action_horizon,

@@ -89,7 +89,17 @@ def test_auxiliary_target_width_comes_from_the_benchmark():
         model_config(libero, dataset_spec(libero), None)
     # sim's own model section turns the target (and keypoint tokens) on; the command line still wins over it
     default = model_config(compose([]), dataset_spec(cfg), 9)
-    assert (default.aux.kind, default.aux.dim, default.vision.keypoints) == ("env_state", 6, 16)
+    assert (default.aux.kind, default.aux.dim, default.vision.keypoints) == ("env_state_guide", 6, 16)
+    assert (default.aux.feed_source, default.aux.feed_noise, default.vision.keypoint_heat) == (
+        "truth",
+        0.4,
+        "standardized",
+    )
+    # another kind does not inherit sim's env_state_guide settings (which it would reject)
+    assert (model.aux.feed_source, model.aux.feed_noise) == ("estimate", 0.0)
+    assert (
+        model_config(compose(["+model.aux.feed_noise=0.2"]), dataset_spec(cfg), 9).aux.feed_source == "truth"
+    )
     assert (default.vision.keypoint_channels, default.vision.keypoint_readout) == (16, "tokens")
     assert default.vision.patch_size == 16  # merged into the preset's vision section, not replacing it
     off = model_config(compose(["+model.aux.kind=none", "+model.vision.keypoints=0"]), dataset_spec(cfg), 9)

@@ -19,9 +19,10 @@ spec:
 sim:
   tasks: [lift, stack, pick_place_can]
 # The embedded recipe's model settings for this data, under the preset's and the command line's model.*
-# (pipelines/common.model_config): regress the object offsets from the prefix (acot/model/aux.py), read by
-# spatial-softmax keypoint tokens from a 16-channel conv net (acot/model/siglip.py). Suite 54.4% against
-# 24.4% without (README); `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model.
+# (pipelines/common.model_config): regress the object offsets from the prefix and feed them to the EAR and
+# action streams, trained on the true offsets + noise, run on the estimate (acot/model/aux.py), read by
+# spatial-softmax keypoint tokens with standardized heatmaps from a 16-channel conv net (acot/model/siglip.py).
+# README: "The estimate as an input"; `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model.
 model:
-  aux: {kind: env_state}
-  vision: {keypoints: 16, keypoint_channels: 16}
+  aux: {kind: env_state_guide, feed_source: truth, feed_noise: 0.4}
+  vision: {keypoints: 16, keypoint_channels: 16, keypoint_heat: standardized, keypoint_temperature: 2.0}
