@@ -110,7 +110,8 @@ class VisionConfig:
     # them (Levine et al.), nearly flat over 32x32 positions at initialisation and, in 3 of 4 `sim` seeds,
     # to the end; `standardized`, each map shifted and scaled to zero mean and unit variance over its pixels,
     # so softmax(temperature * map) starts peaked whatever the net's scale. Over three `sim` seeds the two
-    # scored the same mean (README, "Keypoints that never moved"), so `raw`, the measured recipe, stays.
+    # scored the same mean (README, "Keypoints that never moved"), so `raw` is the library default; `sim`'s
+    # recipe uses `standardized` with aux.kind=env_state_guide (configs/benchmark/sim.yaml).
     keypoint_heat: str = "raw"
     # The softmax temperature at initialisation (learned after): 1 for raw maps; 2 on standardized ones gives
     # entropy ~log(n) - 2, the sharpness the best raw seed reached by itself.
@@ -242,7 +243,7 @@ class AuxConfig:
     """Environment-state targets (acot/model/aux.py): `env_state` regresses the dataset's
     observation.environment_state (privileged simulator state, `dim` wide) from the prefix K/V (training
     only); `env_state_token` estimates it from the image tokens and feeds the estimate as a prefix token;
-    `env_state_guide` regresses it like `env_state` and feeds the estimate to the action expert."""
+    `env_state_guide` regresses it like `env_state` and feeds the estimate to the EAR and action streams."""
 
     kind: str = "none"
     dim: int = 0  # width of observation.environment_state (the benchmark's spec.features.env_state_dim)
@@ -253,8 +254,8 @@ class AuxConfig:
     # env_state_token: fraction of training samples whose token carries the true E instead of the estimate,
     # so the policy learns to rely on the token as it would on a sensor (inference always uses the estimate)
     teacher_forcing: float = 0.0
-    # env_state_guide: std of the Gaussian noise added to the fed estimate in training (normalised units; z-score
-    # 0.3 is ~1 cm of the sim object offsets, the estimate's train-to-held-out gap)
+    # env_state_guide: std of the Gaussian noise added in training to what is fed (estimate or truth), in
+    # normalised units (z-score 0.3 is ~1 cm of the sim object offsets, the estimate's train-to-held-out gap)
     feed_noise: float = 0.0
     # env_state_guide: what training feeds (+ the noise): the head's `estimate`, or the true E (`truth`), so the
     # input is informative from the first step; inference always feeds the estimate

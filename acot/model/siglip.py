@@ -101,7 +101,7 @@ class SpatialKeypoints(nn.Module):
     and each logit's gradient is scaled by its ~1/1024 weight, so a net that starts so can stay so (three of
     four `sim` seeds did, README). `VisionConfig.keypoint_heat=standardized` fixes the maps' contrast
     instead: the net chooses where each map is high, the temperature alone how sharp it is (same suite mean
-    over three seeds, less spread; `raw` stays the default).
+    over three seeds, less spread; `raw` is the library default, `sim`'s recipe standardizes).
     """
 
     def __init__(self, cfg: VisionConfig):
