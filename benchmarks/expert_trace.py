@@ -7,8 +7,10 @@ chunk per `--replan` steps, the same per-chunk seeds, preprocessing through Poli
 would do (the expert is queried, never executed: DAgger's labelling without the aggregation). Per episode it
 reports success, length, the gripper-to-object offset (cm) when the policy first commands the gripper closed,
 the per-phase mean |policy - expert| of the position commands, and over all episodes the correlation of the
-policy's first yaw command with the expert's. With `--output` the summary and the per-step traces are
-written as JSON.
+policy's first yaw command with the expert's. A policy with an auxiliary head (`model.aux`) also reports
+its closed-loop estimate of the object's offset against the simulator's (per chunk, slot 0: the cube, cubeA
+or the can): the mean absolute error per axis over all chunks and over the chunks that start within
+`NEAR_CM` of the object. With `--output` the summary and the per-step traces are written as JSON.
 
 The 2026-12-15 reading on Lift (a 24/30 policy): every first close within 1.5 cm of the cube, failures
 included; first-yaw correlation -0.08 with the `align` expert, which turned to the cube's faces.
@@ -44,6 +46,7 @@ from pipelines.serve import policy_settings  # noqa: E402
 
 OBJECT_POS = {"lift": "cube_pos", "stack": "cubeA_pos", "pick_place_can": "Can_pos"}
 YAW, GRIPPER = 5, 6  # action dims: [dx, dy, dz, droll, dpitch, dyaw, gripper]
+NEAR_CM = 5.0  # "near the object": where a misread offset turns into a missed grasp
 
 
 class LabelledEnv:
@@ -55,6 +58,8 @@ class LabelledEnv:
         self.steps: list[dict] = []
         self.sim_env = env.sim_env
         self._object = OBJECT_POS[env.sim_env.task.name]
+        # set by the policy call before a chunk's first step: its estimate of observation.environment_state
+        self.estimate: np.ndarray | None = None
 
     instruction = property(lambda self: self.env.instruction)
     max_steps = property(lambda self: self.env.max_steps)
@@ -68,15 +73,17 @@ class LabelledEnv:
     def step(self, action: np.ndarray):
         state = self.sim_env.privileged_state()
         label = self.expert.act(self.sim_env)  # advances the expert's phase machine on the visited state
-        self.steps.append(
-            {
-                "phase": self.expert.phase,
-                "eef": state["robot0_eef_pos"].tolist(),
-                "object": state[self._object].tolist(),
-                "policy": np.asarray(action).tolist(),
-                "expert": label.tolist(),
-            }
-        )
+        row = {
+            "phase": self.expert.phase,
+            "eef": state["robot0_eef_pos"].tolist(),
+            "object": state[self._object].tolist(),
+            "policy": np.asarray(action).tolist(),
+            "expert": label.tolist(),
+        }
+        if self.estimate is not None:  # a chunk's first step: the state the policy saw
+            row["estimate"] = np.asarray(self.estimate[:3], float).tolist()  # slot 0, object - gripper (m)
+            self.estimate = None
+        self.steps.append(row)
         return self.env.step(action)
 
     def is_success(self) -> bool:
@@ -101,7 +108,23 @@ def summarize(steps: list[dict], success: bool) -> dict:
         "first_close_offset_cm": (offset[closes[0]] * 100).round(2).tolist() if len(closes) else None,
         "position_error_by_phase": per_phase,
         "first_yaw": [float(policy[0, YAW]), float(expert[0, YAW])],
+        **estimate_errors(steps),
     }
+
+
+def estimate_errors(steps: list[dict]) -> dict:
+    """Mean |estimate - truth| per axis (cm) over the chunk starts, all and within NEAR_CM of the object."""
+    rows = [s for s in steps if "estimate" in s]
+    if not rows:
+        return {}
+    truth = (np.array([s["object"] for s in rows]) - np.array([s["eef"] for s in rows])) * 100  # [c, 3] cm
+    error = np.abs(np.array([s["estimate"] for s in rows]) * 100 - truth)
+    near = np.linalg.norm(truth, axis=1) < NEAR_CM
+
+    def mean(e: np.ndarray) -> list[float] | None:
+        return e.mean(0).round(2).tolist() if len(e) else None
+
+    return {"estimate_error_cm": mean(error), "estimate_error_near_cm": mean(error[near])}
 
 
 def main() -> None:
@@ -130,10 +153,16 @@ def main() -> None:
         raise SystemExit(f"--benchmark {args.benchmark}: the expert trace needs the sim suite")
     inference, safety = policy_settings(cfg)
     runner = PolicyRunner.from_dir(str(args.policy), spec, inference, safety)
-    controller = PolicyController(lambda obs, seed: runner.infer(obs, seed=seed))
     env = LabelledEnv(
         build_suite(env_cfg, spec).make_env(args.task), lambda: make_expert(args.task, args.grasp_yaw)
     )
+
+    def call(obs: dict, seed: int) -> dict:
+        out = runner.infer(obs, seed=seed)
+        env.estimate = out.get("env_state")
+        return out
+
+    controller = PolicyController(call)
     episodes = []
     for i in range(args.episodes):
         episode = EpisodeSpec(task=args.task, index=i, seed=args.seed + i)
@@ -150,6 +179,14 @@ def main() -> None:
         "successes": sum(e["success"] for e in episodes),
         "first_yaw_correlation": corr,
     }
+    for outcome, group in (("successes", True), ("failures", False)):
+        near = [
+            e["estimate_error_near_cm"]
+            for e in episodes
+            if e["success"] == group and e.get("estimate_error_near_cm")
+        ]
+        if near:
+            summary[f"estimate_error_near_cm_{outcome}"] = np.mean(near, axis=0).round(2).tolist()
     print(json.dumps(summary))
     if args.output is not None:
         args.output.write_text(json.dumps({**summary, "traces": episodes}))

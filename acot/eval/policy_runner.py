@@ -205,12 +205,17 @@ class PolicyRunner:
             coarse = self.normalizer.unnormalize(
                 "coarse_actions", out["coarse_actions"][..., :a].float().cpu().numpy()
             )
+        estimate = None
+        if "env_state" in out and "env_state" in self.normalizer.offset:
+            estimate = self.normalizer.unnormalize("env_state", out["env_state"].float().cpu().numpy())
         results = []
         for i, obs in enumerate(checked[:n]):
             clamped, report = self.safety.apply(actions[i], obs.get(STATE))
             result: dict[str, Any] = {"actions": clamped, "safety": report.to_dict()}
             if coarse is not None:
                 result["coarse_actions"] = coarse[i].astype(np.float32)
+            if estimate is not None:  # the policy's reading of observation.environment_state (model.aux)
+                result["env_state"] = estimate[i].astype(np.float32)
             results.append(result)
         return results
 

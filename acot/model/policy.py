@@ -265,7 +265,8 @@ class ACoTPolicy(nn.Module):
         coarse_noise: Tensor | None = None,  # [b, H_ref, a]
     ) -> dict[str, Tensor]:
         """One prefix pass; the IAR once; EAR Euler steps, then action Euler steps, all on the same cache.
-        -> `actions` [b, H, a] and, with the EAR, `coarse_actions` [b, H_ref, a] (normalised space)."""
+        -> `actions` [b, H, a], with the EAR `coarse_actions` [b, H_ref, a], and with an auxiliary head
+        (model.aux) its estimate of the environment state `env_state` [b, e] (all in normalised space)."""
         cfg, b = self.cfg, obs.batch_size
         device = obs.tokenized_prompt.device
         prefix, cache = self.encode_prefix(obs)
@@ -273,8 +274,11 @@ class ACoTPolicy(nn.Module):
         out: dict[str, Tensor] = {}
         if self.iar is not None:
             guides["implicit"] = self.iar(cache, prefix.mask)
-        if self.feed is not None:
-            guides["env_state"] = self.feed.prepare(self.aux(prefix.estimate, cache, prefix.mask))
+        if self.aux is not None:
+            # returned for every aux kind (one small readout): closed-loop diagnostics compare it with the sim
+            out["env_state"] = estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
+            if self.feed is not None:
+                guides["env_state"] = self.feed.prepare(estimate)
         if self.ear is not None:
             head, stream = self.ear.head, self.ear.stream
             if coarse_noise is None:

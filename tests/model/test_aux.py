@@ -236,6 +236,18 @@ def test_feed_source_truth_trains_on_the_true_state_and_infers_from_the_estimate
     assert flows(first) == flows(second)
 
 
+@pytest.mark.parametrize("kind", ["env_state", "env_state_token", "env_state_guide"])
+def test_sampling_returns_the_heads_estimate(kind):
+    torch.manual_seed(0)
+    policy = ACoTPolicy(aux_config(kind=kind)).eval()
+    obs = make_observation(policy.cfg, batch=3)
+    prefix, cache = policy.encode_prefix(obs)
+    want = policy.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
+    out = policy.sample_actions(obs, 2, 2)
+    torch.testing.assert_close(out["env_state"], want)
+    assert "env_state" not in ACoTPolicy(tiny_config("ear_iar")).eval().sample_actions(obs, 2, 2)
+
+
 def test_errors_name_the_fix():
     with pytest.raises(ValueError, match="aux.dim"):
         AuxConfig(kind="env_state")
