@@ -10,9 +10,10 @@ import pytest
 from websockets.exceptions import ConnectionClosedError
 from websockets.sync.client import connect
 
+from acot.model.config import AuxConfig
 from acot.serve.protocol import packb, unpackb
 from acot.serve.server import PolicyServer, ServerConfig, apply_aliases
-from tests.serve.conftest import ACTION_DIM, FRONT, STATE, observation
+from tests.serve.conftest import ACTION_DIM, FRONT, STATE, make_runner, observation
 
 
 def _client(server):
@@ -160,28 +161,9 @@ def test_config_errors(kwargs, problem):
 
 def test_a_policy_with_an_aux_head_also_returns_its_estimate_unnormalised(server):
     """`env_state` is the policy's reading of observation.environment_state, in the dataset's units."""
-    import dataclasses
-
-    import torch
-
-    from acot.data.normalize import Normalizer
-    from acot.eval.policy_runner import PolicyRunner
-    from acot.model.config import AuxConfig
-    from acot.model.policy import ACoTPolicy
-    from tests.serve.conftest import make_runner
-
-    base = make_runner()
-    torch.manual_seed(0)
-    cfg = dataclasses.replace(base.cfg, aux=AuxConfig(kind="env_state_guide", dim=3))
-    stats = {
-        k: {"mean": base.normalizer.offset[k], "std": base.normalizer.scale[k]}
-        for k in base.normalizer.offset
-    }
-    stats["env_state"] = {"mean": np.array([1.0, 2.0, 3.0]), "std": np.array([10.0, 10.0, 10.0])}
-    policy = ACoTPolicy(cfg).eval()
-    runner = PolicyRunner(policy, cfg, Normalizer.from_stats(stats), base.spec, action_steps=2, ear_steps=2)
+    runner = make_runner(aux=AuxConfig(kind="env_state_guide", dim=3))
     obs = observation(np.random.default_rng(0))
     reply = runner.infer(obs, seed=3)
-    normalised = policy.sample_actions(runner._observation(runner._check(obs, 0)), 2, 2)["env_state"][0]
+    normalised = runner.model.sample_actions(runner._observation(runner._check(obs, 0)), 2, 2)["env_state"][0]
     np.testing.assert_allclose(reply["env_state"], normalised.numpy() * 10.0 + [1.0, 2.0, 3.0], rtol=1e-5)
     assert "env_state" not in server.policy.infer(obs, seed=3)  # no aux head, no key
