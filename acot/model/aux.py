@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from acot.model.config import ModelConfig
+from acot.model.feed import SuffixFeed
 from acot.model.gemma import KVCache
 
 
@@ -100,21 +101,15 @@ class StateEstimator(nn.Module):
         return estimate, self.token_proj(fed)[:, None, :]
 
 
-class EstimateFeed(nn.Module):
+class EstimateFeed(SuffixFeed):
     """`env_state_guide`, in the suffix: the head's estimate [b, e] -> an additive term of every token of the
-    action stream and of the EAR stream, and of each stream's adaRMS condition (FiLM-like, as diffusion
-    policies condition on observations). The EAR needs it as much as the action expert: training hands the
-    action expert the true coarse trajectory (Z_ex, teacher forcing), so at inference the positions reach the
-    actions mostly through the EAR's own sample."""
+    action stream and of the EAR stream, and of each stream's adaRMS condition (acot/model/feed.py). The EAR
+    needs it as much as the action expert: training hands the action expert the true coarse trajectory (Z_ex,
+    teacher forcing), so at inference the positions reach the actions mostly through the EAR's own sample."""
 
     def __init__(self, cfg: ModelConfig):
-        super().__init__()
+        super().__init__(cfg, cfg.aux.dim)
         self.noise, self.source = cfg.aux.feed_noise, cfg.aux.feed_source
-        widths = {"action": cfg.action_expert.width}
-        if cfg.uses_ear:
-            widths["ear"] = cfg.ear_expert.width
-        self.to_tokens = nn.ModuleDict({name: nn.Linear(cfg.aux.dim, w) for name, w in widths.items()})
-        self.to_cond = nn.ModuleDict({name: nn.Linear(cfg.aux.dim, w) for name, w in widths.items()})
 
     def prepare(self, estimate: Tensor, truth: Tensor | None = None) -> Tensor:  # [b, e] -> [b, e]
         """What the streams read: the estimate, or in training with feed_source=truth the true E [b, e]."""
@@ -128,13 +123,6 @@ class EstimateFeed(nn.Module):
         if self.training and self.noise > 0:
             fed = fed + self.noise * torch.randn_like(fed)
         return fed
-
-    def forward(self, stream: str, tokens: Tensor, cond: Tensor, fed: Tensor) -> tuple[Tensor, Tensor]:
-        """tokens [n, m, w], cond [n, w], fed [n, e] (rows aligned with the tokens') -> (tokens, cond)."""
-        return (
-            tokens + self.to_tokens[stream](fed).to(tokens.dtype)[:, None, :],
-            cond + self.to_cond[stream](fed).to(cond.dtype),
-        )
 
 
 class PrefixEstimate(nn.Module):

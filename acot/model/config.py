@@ -116,9 +116,20 @@ class VisionConfig:
     # The softmax temperature at initialisation (learned after): 1 for raw maps; 2 on standardized ones gives
     # entropy ~log(n) - 2, the sharpness the best raw seed reached by itself.
     keypoint_temperature: float = 1.0
+    # Also add every camera's keypoint coordinates to the action and EAR streams' tokens and adaRMS conditions
+    # (acot/model/feed.py), the observation conditioning of diffusion_policy's denoiser: the positions reach the
+    # suffix without an attention read over the prefix. Trained end to end by the flow losses.
+    keypoint_feed: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("vision.stem", self.stem, VISION_STEMS)
+        if not isinstance(self.keypoint_feed, bool):
+            raise ValueError(f"vision.keypoint_feed must be true or false, got {self.keypoint_feed!r}")
+        if self.keypoint_feed and self.keypoints < 1:
+            raise ValueError(
+                "vision.keypoint_feed=true feeds the keypoints' coordinates to the suffix, so it needs keypoints: "
+                "set vision.keypoints (e.g. 16) or vision.keypoint_feed=false"
+            )
         _check_choice("vision.keypoint_readout", self.keypoint_readout, KEYPOINT_READOUTS)
         _check_choice("vision.keypoint_heat", self.keypoint_heat, KEYPOINT_HEATS)
         if not self.keypoint_temperature > 0:

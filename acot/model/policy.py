@@ -11,6 +11,8 @@ Legend (paper -> code):
     (ours) environment-state target   self.aux (None / EnvStateHead / PrefixEstimate) and, for
                                       env_state_token, self.vlm.estimator: env_state [b, e] (aux.py);
                                       for env_state_guide, self.feed: the estimate into the suffix streams
+    (ours) keypoint feed              self.keypoint_feed (vision.keypoint_feed): the keypoints' (y, x)
+                                      into the suffix streams, guides["keypoints"] [b, c * K * 2] (feed.py)
     action chunk a, horizon H         actions [b, H, a], cfg.action_horizon
     flow time t (t=1 noise)           t [b]; x_t = t * noise + (1 - t) * x, u = noise - x
 
@@ -32,6 +34,7 @@ from acot.model.agp import build_guidance
 from acot.model.aux import aux_loss, build_aux, build_feed
 from acot.model.config import ModelConfig
 from acot.model.ear import ExplicitActionReasoner
+from acot.model.feed import build_keypoint_feed
 from acot.model.flow import FlowHead, euler_sample, interpolate, sample_time
 from acot.model.freeze import apply_freeze
 from acot.model.gemma import AdaRMSNorm, KVCache, MultiExpertGemma
@@ -59,19 +62,12 @@ class ACoTPolicy(nn.Module):
         self.guidance = build_guidance(cfg)
         self.aux = build_aux(cfg)
         self.feed = build_feed(cfg)
-        self._init_weights()
+        _init_weights(self)
+        # built and initialised after the rest, whose initial weights (and so a seed's run) it leaves unchanged
+        self.keypoint_feed = build_keypoint_feed(cfg)
+        if self.keypoint_feed is not None:
+            _init_weights(self.keypoint_feed)
         apply_freeze(self, cfg.freeze)
-
-    def _init_weights(self) -> None:
-        # N(0, 0.02) everywhere (the official init of new glue modules; pretrained weights overwrite the
-        # rest in weights.init_from_pi05), then adaRMS modulation zeroed so experts start as identity.
-        for module in self.modules():
-            if isinstance(module, (nn.Linear, nn.Conv2d, nn.Embedding)):
-                nn.init.normal_(module.weight, std=0.02)
-                if getattr(module, "bias", None) is not None:
-                    nn.init.zeros_(module.bias)
-            elif isinstance(module, AdaRMSNorm):
-                module.reset_parameters()
 
     def components(self) -> dict[str, list[nn.Module]]:
         """Named parts for freezing and parameter reports (their parameters are disjoint and complete)."""
@@ -97,6 +93,8 @@ class ACoTPolicy(nn.Module):
             parts.setdefault("aux", []).append(self.aux)
         if self.feed is not None:
             parts["aux"].append(self.feed)
+        if self.keypoint_feed is not None:
+            parts["glue"].append(self.keypoint_feed)
         return parts
 
     # -----------------------------------------------------------------------------------------------------
@@ -131,8 +129,24 @@ class ACoTPolicy(nn.Module):
         return self.guidance(tokens, guides), cond
 
     def fed(self, name: str, stream: Stream, guides: dict[str, Tensor]) -> Stream:
-        """A suffix stream with the estimated environment state added (env_state_guide), else as is."""
-        return stream if self.feed is None else self.feed(name, *stream, guides["env_state"])
+        """A suffix stream plus its feeds (acot/model/feed.py): the estimated environment state
+        (env_state_guide) and the keypoint coordinates (vision.keypoint_feed), where configured."""
+        if self.feed is not None:
+            stream = self.feed(name, *stream, guides["env_state"])
+        if self.keypoint_feed is not None:
+            stream = self.keypoint_feed(name, *stream, guides["keypoints"])
+        return stream
+
+    def prefix_guides(self, prefix: Prefix, cache: KVCache) -> dict[str, Tensor]:
+        """The per-observation guides read from the prefix before any suffix pass: Z_im (IAR) and the
+        keypoints of the keypoint feed; the estimate's feed is added by the callers (training vs inference)."""
+        guides: dict[str, Tensor] = {}
+        if self.iar is not None:
+            guides["implicit"] = self.iar(cache, prefix.mask)  # once per observation, before repeating
+        if self.keypoint_feed is not None:
+            assert prefix.keypoints is not None, "vision.keypoint_feed requires vision.keypoints (config)"
+            guides["keypoints"] = prefix.keypoints
+        return guides
 
     # -----------------------------------------------------------------------------------------------------
     # Training
@@ -159,9 +173,7 @@ class ACoTPolicy(nn.Module):
         self._check_targets(obs, actions, coarse_actions, noise_draws, env_state, env_state_forced)
         teacher = None if env_state_forced is None else (env_state, env_state_forced.bool())
         prefix, cache = self.encode_prefix(obs, teacher)
-        guides: dict[str, Tensor] = {}
-        if self.iar is not None:
-            guides["implicit"] = self.iar(cache, prefix.mask)  # once per observation, before repeating
+        guides = self.prefix_guides(prefix, cache)
         aux = (None, None)
         if self.aux is not None:
             estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
@@ -270,10 +282,8 @@ class ACoTPolicy(nn.Module):
         cfg, b = self.cfg, obs.batch_size
         device = obs.tokenized_prompt.device
         prefix, cache = self.encode_prefix(obs)
-        guides: dict[str, Tensor] = {}
+        guides = self.prefix_guides(prefix, cache)
         out: dict[str, Tensor] = {}
-        if self.iar is not None:
-            guides["implicit"] = self.iar(cache, prefix.mask)
         if self.aux is not None:
             # returned for every aux kind (one small readout): closed-loop diagnostics compare it with the sim
             out["env_state"] = estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
@@ -319,3 +329,15 @@ def _squared_error(pred: Tensor, target: Tensor, is_pad: Tensor | None) -> tuple
 def _per_observation(err_sum: Tensor, count: Tensor, draws: int) -> Tensor:
     """Rows are observation-major ([obs0 draw0, obs0 draw1, ...]) -> mean per observation [b]."""
     return err_sum.view(-1, draws).sum(dim=1) / count.view(-1, draws).sum(dim=1).clamp(min=1)
+
+
+def _init_weights(root: nn.Module) -> None:
+    # N(0, 0.02) everywhere (the official init of new glue modules; pretrained weights overwrite the
+    # rest in weights.init_from_pi05), then adaRMS modulation zeroed so experts start as identity.
+    for module in root.modules():
+        if isinstance(module, (nn.Linear, nn.Conv2d, nn.Embedding)):
+            nn.init.normal_(module.weight, std=0.02)
+            if getattr(module, "bias", None) is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, AdaRMSNorm):
+            module.reset_parameters()

@@ -125,6 +125,12 @@ class SpatialKeypoints(nn.Module):
     def coordinates(self, images: Tensor) -> Tensor:  # -> [b, K, 2] (y, x)
         return spatial_soft_argmax(self.heatmaps(images), self.log_temperature.exp())
 
+    def forward(self, images: Tensor) -> Tensor:  # -> [b, K or 1, width], the tokens
+        return self.embed(self.coordinates(images).to(images.dtype))
+
+    def embed(self, coords: Tensor) -> Tensor:  # [b, K, 2] -> [b, K or 1, width]
+        raise NotImplementedError
+
     def flatness(self, images: Tensor) -> Tensor:  # -> [b, K]
         """Entropy of each keypoint's softmax over its map, over the entropy of a flat one: 1 means the
         keypoint sits at the image centre whatever the image (the stuck state), ~0 one sharp peak."""
@@ -143,8 +149,7 @@ class KeypointTokens(SpatialKeypoints):
         self.coord_embedding = nn.Linear(2, cfg.width)
         self.identity_embedding = nn.Embedding(cfg.keypoints, cfg.width)
 
-    def forward(self, images: Tensor) -> Tensor:
-        coords = self.coordinates(images).to(images.dtype)
+    def embed(self, coords: Tensor) -> Tensor:  # [b, K, 2] -> [b, K, width]
         return self.coord_embedding(coords) + self.identity_embedding.weight
 
 
@@ -163,8 +168,7 @@ class KeypointSummary(SpatialKeypoints):
             nn.Linear(2 * cfg.keypoints, cfg.width), nn.GELU(), nn.Linear(cfg.width, cfg.width)
         )
 
-    def forward(self, images: Tensor) -> Tensor:
-        coords = self.coordinates(images).to(images.dtype)  # [b, K, 2]
+    def embed(self, coords: Tensor) -> Tensor:  # [b, K, 2] -> [b, 1, width]
         return self.embedding(coords.flatten(1))[:, None, :]
 
 
@@ -214,6 +218,10 @@ class SigLIP(nn.Module):
         self.post_layernorm = nn.LayerNorm(cfg.width, eps=_LN_EPS)
 
     def forward(self, images: Tensor) -> Tensor:
+        return self.encode(images)[0]
+
+    def encode(self, images: Tensor) -> tuple[Tensor, Tensor | None]:
+        """-> (features [b, p + K (or 1), w], the keypoints' (y, x) [b, K, 2] or None without keypoints)."""
         if images.shape[-2:] != (self.image_size, self.image_size):
             raise ValueError(
                 f"images are {tuple(images.shape[-2:])}, the model expects {self.image_size}x{self.image_size}; "
@@ -221,8 +229,10 @@ class SigLIP(nn.Module):
             )
         x = self.patch_embedding(images).flatten(2).transpose(1, 2)  # [b, p, w]
         x = x + self.position_embedding.weight
+        coords = None
         if self.keypoints is not None:
-            x = torch.cat([x, self.keypoints(images)], dim=1)  # [b, p + K (or 1), w]
+            coords = self.keypoints.coordinates(images).to(images.dtype)  # [b, K, 2]
+            x = torch.cat([x, self.keypoints.embed(coords)], dim=1)  # [b, p + K (or 1), w]
         for layer in self.layers:
             x = layer(x)
-        return self.post_layernorm(x)
+        return self.post_layernorm(x), coords

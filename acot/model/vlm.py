@@ -25,6 +25,8 @@ class Prefix:
     tokens: Tensor  # [b, T, w_llm], T = cameras * patches + max_token_len (+ 1 state token) (+ 1 estimate)
     mask: Tensor  # [b, T] bool, False for absent cameras and prompt padding
     estimate: Tensor | None = None  # [b, e] the estimated normalised environment state (env_state_token)
+    # [b, c * K * 2] every camera's keypoint (y, x) in [-1, 1], zeros for absent cameras (vision.keypoints)
+    keypoints: Tensor | None = None
 
 
 class VLM(nn.Module):
@@ -45,10 +47,15 @@ class VLM(nn.Module):
         """``teacher``: (true E, forced mask) for env_state_token's teacher forcing (training only)."""
         b = obs.batch_size
         images = torch.stack([obs.images[k] for k in self.image_keys], dim=1)  # [b, c, 3, S, S]
-        patches = self.projector(self.vision(images.flatten(0, 1)))  # [b * c, p, w]
+        features, coords = self.vision.encode(images.flatten(0, 1))  # [b * c, p, w_vis], [b * c, K, 2]
+        patches = self.projector(features)  # [b * c, p, w]
         num_patches = patches.shape[1]
         image_tokens = patches.reshape(b, -1, patches.shape[-1])  # [b, c * p, w]
         camera_mask = torch.stack([obs.image_masks[k] for k in self.image_keys], dim=1)  # [b, c]
+        keypoints = None
+        if coords is not None:
+            present = camera_mask[:, :, None, None].to(coords.dtype)
+            keypoints = (coords.reshape(b, len(self.image_keys), *coords.shape[1:]) * present).flatten(1)
         image_mask = camera_mask.repeat_interleave(num_patches, dim=1)  # [b, c * p]
 
         text_tokens = self.embedder(obs.tokenized_prompt) * self.embed_scale  # [b, t, w]
@@ -67,4 +74,4 @@ class VLM(nn.Module):
             estimate, token = self.estimator(image_tokens, image_mask, teacher)
             tokens.append(token)
             masks.append(torch.ones(b, 1, dtype=torch.bool, device=token.device))
-        return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1), estimate)
+        return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1), estimate, keypoints)

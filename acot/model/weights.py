@@ -157,7 +157,16 @@ PI05_ALIASES = {"action_time_mlp_in.": "time_mlp_in.", "action_time_mlp_out.": "
 _PALIGEMMA_LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
 PI05_IGNORED = (_PALIGEMMA_LM_HEAD, "paligemma_with_expert.gemma_expert.lm_head.weight")
 # our modules that pi0.5 does not have
-NEW_PREFIXES = ("iar.", "guidance.", "aux.", "vlm.state_proj.", "vlm.estimator.", "vlm.vision.keypoints.")
+NEW_PREFIXES = (
+    "iar.",
+    "guidance.",
+    "aux.",
+    "feed.",
+    "keypoint_feed.",
+    "vlm.state_proj.",
+    "vlm.estimator.",
+    "vlm.vision.keypoints.",
+)
 
 
 @dataclass
