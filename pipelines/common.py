@@ -58,6 +58,13 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
         # the benchmark's aux settings belong to its kind (sim's feed_source / feed_noise to env_state_guide):
         # another kind from the command line starts from that kind's defaults
         bench = {k: v for k, v in bench.items() if k != "aux"}
+    line_vision = line.get("vision") or {}
+    if line_vision.get("keypoints") == 0 and "keypoint_feed" not in line_vision:
+        # likewise the benchmark's keypoint feed belongs to its keypoints: `+model.vision.keypoints=0` drops it
+        bench = {
+            **bench,
+            "vision": {k: v for k, v in (bench.get("vision") or {}).items() if k != "keypoint_feed"},
+        }
     node = plain(OmegaConf.merge(bench, line))
     derived = {
         "action_dim": spec.action_space.dim,

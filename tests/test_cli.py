@@ -101,9 +101,16 @@ def test_auxiliary_target_width_comes_from_the_benchmark():
         model_config(compose(["+model.aux.feed_noise=0.2"]), dataset_spec(cfg), 9).aux.feed_source == "truth"
     )
     assert (default.vision.keypoint_channels, default.vision.keypoint_readout) == (16, "tokens")
+    assert default.vision.keypoint_feed
     assert default.vision.patch_size == 16  # merged into the preset's vision section, not replacing it
     off = model_config(compose(["+model.aux.kind=none", "+model.vision.keypoints=0"]), dataset_spec(cfg), 9)
-    assert (off.aux.kind, off.vision.keypoints) == ("none", 0)
+    assert (off.aux.kind, off.vision.keypoints, off.vision.keypoint_feed) == ("none", 0, False)
+    fed_off = model_config(compose(["+model.vision.keypoint_feed=false"]), dataset_spec(cfg), 9)
+    assert (fed_off.vision.keypoints, fed_off.vision.keypoint_feed) == (16, False)
+    with pytest.raises(ValueError, match="needs keypoints"):  # asked for both: the contradiction is reported
+        model_config(
+            compose(["+model.vision.keypoints=0", "+model.vision.keypoint_feed=true"]), dataset_spec(cfg), 9
+        )
     plain_libero = compose(["benchmark=libero"])
     assert model_config(plain_libero, dataset_spec(plain_libero), None).aux.kind == "none"
 

@@ -118,7 +118,8 @@ class VisionConfig:
     keypoint_temperature: float = 1.0
     # Also add every camera's keypoint coordinates to the action and EAR streams' tokens and adaRMS conditions
     # (acot/model/feed.py), the observation conditioning of diffusion_policy's denoiser: the positions reach the
-    # suffix without an attention read over the prefix. Trained end to end by the flow losses.
+    # suffix without an attention read over the prefix. Trained end to end by the flow losses. Off by default
+    # (the official model); `sim`'s recipe turns it on (README, "The keypoints as an input").
     keypoint_feed: bool = False
 
     def __post_init__(self) -> None:

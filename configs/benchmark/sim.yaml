@@ -21,8 +21,10 @@ sim:
 # The embedded recipe's model settings for this data, under the preset's and the command line's model.*
 # (pipelines/common.model_config): regress the object offsets from the prefix and feed them to the EAR and
 # action streams, trained on the true offsets + noise, run on the estimate (acot/model/aux.py), read by
-# spatial-softmax keypoint tokens with standardized heatmaps from a 16-channel conv net (acot/model/siglip.py).
-# README: "The estimate as an input"; `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model.
+# spatial-softmax keypoint tokens with standardized heatmaps from a 16-channel conv net (acot/model/siglip.py),
+# whose coordinates are fed to the same streams as well (acot/model/feed.py).
+# README: "The keypoints as an input"; `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model
+# (without keypoints there is no keypoint feed either; `+model.vision.keypoint_feed=false` drops the feed alone).
 model:
   aux: {kind: env_state_guide, feed_source: truth, feed_noise: 0.4}
-  vision: {keypoints: 16, keypoint_channels: 16, keypoint_heat: standardized, keypoint_temperature: 2.0}
+  vision: {keypoints: 16, keypoint_channels: 16, keypoint_heat: standardized, keypoint_temperature: 2.0, keypoint_feed: true}
