@@ -111,8 +111,12 @@ class EstimateFeed(SuffixFeed):
         super().__init__(cfg, cfg.aux.dim)
         self.noise, self.source = cfg.aux.feed_noise, cfg.aux.feed_source
 
-    def prepare(self, estimate: Tensor, truth: Tensor | None = None) -> Tensor:  # [b, e] -> [b, e]
-        """What the streams read: the estimate, or in training with feed_source=truth the true E [b, e]."""
+    def prepare(
+        self, estimate: Tensor, truth: Tensor | None = None, noise: Tensor | None = None
+    ) -> Tensor:  # [b, e] -> [b, e]
+        """What the streams read: the estimate, or in training with feed_source=truth the true E [b, e], plus
+        in training `feed_noise` times ``noise`` [b, e] (N(0, 1): training passes the sample-keyed draws of
+        acot/train/data.py, so the step uses no global RNG; drawn here when None)."""
         if self.training and self.source == "truth":
             assert truth is not None, "feed_source=truth trains on the true environment state"
             estimate = truth.to(estimate.dtype)
@@ -121,7 +125,7 @@ class EstimateFeed(SuffixFeed):
         # unseen ones (held-out aux MSE ~2x the training one, README), which closed loop always meets.
         fed = estimate.detach()
         if self.training and self.noise > 0:
-            fed = fed + self.noise * torch.randn_like(fed)
+            fed = fed + self.noise * (torch.randn_like(fed) if noise is None else noise.to(fed.dtype))
         return fed
 
 

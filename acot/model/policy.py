@@ -166,11 +166,14 @@ class ACoTPolicy(nn.Module):
         time: Tensor | None = None,  # [b * noise_draws]; Beta(1.5, 1) when None, shared by both flows
         env_state: Tensor | None = None,  # [b, e] normalised; required with an auxiliary head
         env_state_forced: Tensor | None = None,  # [b] bool: the estimate token carries env_state (teacher)
+        feed_noise: Tensor | None = None,  # [b, e] N(0, 1) of env_state_guide's fed state; drawn when None
     ) -> dict[str, Tensor | None]:
         """Flow-matching loss. Keys: `loss` (scalar), `action_flow`, `ear_flow` (None without EAR), `aux`
         (None without an auxiliary head) and `*_per_sample` [b] (averaged over noise draws and valid steps)."""
         cfg = self.cfg
-        self._check_targets(obs, actions, coarse_actions, noise_draws, env_state, env_state_forced)
+        self._check_targets(
+            obs, actions, coarse_actions, noise_draws, env_state, env_state_forced, feed_noise
+        )
         teacher = None if env_state_forced is None else (env_state, env_state_forced.bool())
         prefix, cache = self.encode_prefix(obs, teacher)
         guides = self.prefix_guides(prefix, cache)
@@ -179,7 +182,7 @@ class ACoTPolicy(nn.Module):
             estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
             aux = aux_loss(estimate, env_state)
             if self.feed is not None:
-                guides["env_state"] = self.feed.prepare(estimate, env_state)
+                guides["env_state"] = self.feed.prepare(estimate, env_state, feed_noise)
 
         prefix_mask = prefix.mask
         if noise_draws > 1:  # k flow samples per observation share its prefix pass (rows observation-major)
@@ -238,8 +241,14 @@ class ACoTPolicy(nn.Module):
         noise_draws: int,
         env_state: Tensor | None,
         env_state_forced: Tensor | None = None,
+        feed_noise: Tensor | None = None,
     ) -> None:
         cfg, b = self.cfg, obs.batch_size
+        if feed_noise is not None and (self.feed is None or feed_noise.shape != (b, cfg.aux.dim)):
+            raise ValueError(
+                f"feed_noise [b, aux.dim] = {[b, cfg.aux.dim]} (got {list(feed_noise.shape)}) is the noise of "
+                f"env_state_guide's fed state: it needs model.aux.kind=env_state_guide (got {cfg.aux.kind!r})."
+            )
         if actions.shape != (b, cfg.action_horizon, cfg.action_dim):
             raise ValueError(
                 f"actions must be [b, H, a] = {[b, cfg.action_horizon, cfg.action_dim]}, got {list(actions.shape)}."

@@ -347,20 +347,28 @@ class ChunkDataset(Dataset):
 
 
 def flow_draws(keys: Sequence[int], seed: int, model: ModelConfig, draws: int) -> dict[str, torch.Tensor]:
-    """Noise and flow time of each sample's ``draws`` draws, observation-major as compute_loss expects."""
+    """Noise and flow time of each sample's ``draws`` draws, observation-major as compute_loss expects, and
+    with env_state_guide's `aux.feed_noise` the standard-normal noise of each sample's fed state (one per
+    observation): keyed by the sample, so resume and the worker count leave every draw as it was."""
     flow: FlowConfig = model.flow
-    noise, coarse, time = [], [], []
+    feed_noise = model.aux.kind == "env_state_guide" and model.aux.feed_noise > 0
+    noise, coarse, time, feed = [], [], [], []
     for key in keys:
         rng = np.random.default_rng([seed, int(key), _NOISE])
         noise.append(rng.standard_normal((draws, model.action_horizon, model.action_dim), dtype=np.float32))
         coarse.append(rng.standard_normal((draws, model.ref_horizon, model.action_dim), dtype=np.float32))
         t = rng.beta(flow.time_beta_alpha, flow.time_beta_beta, draws) * flow.time_scale + flow.time_offset
         time.append(t.astype(np.float32))
-    return {
+        if feed_noise:  # drawn last, so the flow draws are the same with and without it
+            feed.append(rng.standard_normal((1, model.aux.dim), dtype=np.float32))
+    out = {
         "noise": torch.from_numpy(np.concatenate(noise)),  # [b * draws, H, a]
         "coarse_noise": torch.from_numpy(np.concatenate(coarse)),  # [b * draws, H_ref, a]
         "time": torch.from_numpy(np.concatenate(time)),  # [b * draws]
     }
+    if feed_noise:
+        out["feed_noise"] = torch.from_numpy(np.concatenate(feed))  # [b, e]
+    return out
 
 
 TARGET_KEYS = ("actions", "action_is_pad", "coarse_actions", "coarse_is_pad")

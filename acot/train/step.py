@@ -18,7 +18,8 @@ from acot.model.policy import ACoTPolicy
 from acot.train.ema import EMA
 
 TARGETS = ("actions", "coarse_actions", "action_is_pad", "coarse_is_pad", "noise", "coarse_noise", "time")
-OPTIONAL_TARGETS = ("env_state", "env_state_forced")  # with an environment-state target (model.aux)
+# with an environment-state target (model.aux); feed_noise with env_state_guide's aux.feed_noise
+OPTIONAL_TARGETS = ("env_state", "env_state_forced", "feed_noise")
 LOSS_KEYS = ("loss", "action_flow", "ear_flow", "aux")  # None (skipped) where the variant lacks the part
 
 
@@ -42,6 +43,7 @@ class FlowLoss(nn.Module):
             time=targets["time"],
             env_state=targets.get("env_state"),
             env_state_forced=targets.get("env_state_forced"),
+            feed_noise=targets.get("feed_noise"),
         )
 
 

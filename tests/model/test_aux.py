@@ -208,6 +208,39 @@ def test_the_flow_losses_do_not_train_the_guide_estimate(variant):
     assert any(p.grad is not None and p.grad.any() for p in policy.aux.parameters())
 
 
+def test_given_feed_noise_the_loss_uses_no_global_rng():
+    """Training passes the sample-keyed draws (acot/train/data.py): the loss is then the same whatever the
+    global RNG, and the fed state is truth + feed_noise * the draw."""
+    torch.manual_seed(0)
+    cfg = tiny_config(aux=AuxConfig(kind="env_state_guide", dim=DIM, feed_source="truth", feed_noise=0.4))
+    policy = ACoTPolicy(cfg).train()
+    obs = make_observation(cfg, batch=2)
+    actions, coarse = make_targets(cfg, batch=2)
+    g = torch.Generator().manual_seed(5)
+    draws = {
+        "noise": torch.randn(4, cfg.action_horizon, cfg.action_dim, generator=g),
+        "coarse_noise": torch.randn(4, cfg.ref_horizon, cfg.action_dim, generator=g),
+        "time": torch.rand(4, generator=g),
+        "env_state": torch.randn(2, DIM, generator=g),
+        "feed_noise": torch.randn(2, DIM, generator=g),
+    }
+    losses = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        losses.append(policy.compute_loss(obs, actions, coarse, 2, **draws)["loss"])
+    torch.testing.assert_close(losses[0], losses[1], rtol=0, atol=0)
+    truth = draws["env_state"]
+    fed = policy.feed.prepare(torch.zeros(2, DIM), truth, draws["feed_noise"])
+    torch.testing.assert_close(fed, truth + 0.4 * draws["feed_noise"])
+    torch.manual_seed(3)
+    without = policy.compute_loss(
+        obs, actions, coarse, 2, **{k: v for k, v in draws.items() if k != "feed_noise"}
+    )
+    assert not torch.allclose(without["loss"], losses[0])  # else drawn from the global RNG, as before
+    with pytest.raises(ValueError, match="feed_noise"):
+        policy.compute_loss(obs, actions, coarse, 2, **{**draws, "feed_noise": torch.zeros(3, DIM)})
+
+
 def test_the_guide_feed_noise_is_drawn_in_training_only():
     feed = guide_policy(noise=0.3).feed
     estimate = torch.zeros(20000, DIM)

@@ -139,6 +139,25 @@ def test_collate_builds_observation_and_keyed_flow_draws(parts, spec):
     assert ((batch["time"] > 0) & (batch["time"] <= 1)).all()
     alone = D.flow_draws([40], 0, model, 3)  # a sample's draws depend on its key only
     torch.testing.assert_close(alone["noise"], batch["noise"][3:6])
+    assert "feed_noise" not in batch
+
+
+def test_the_feed_noise_is_a_keyed_draw_that_leaves_the_flow_draws_unchanged():
+    """env_state_guide's feed noise comes with the flow draws, one [e] draw per observation keyed like them,
+    so the train step draws nothing from the global RNG (exact resume; the same noise with 1 or 2 workers)."""
+    guide = model_config_from_dict(
+        {**MODEL, "aux": {"kind": "env_state_guide", "dim": 3, "feed_source": "truth", "feed_noise": 0.4}}
+    )
+    plain = model_config_from_dict(MODEL)
+    keys = [5, 17, 903]
+    draws = D.flow_draws(keys, 0, guide, 2)
+    assert draws["feed_noise"].shape == (3, 3)
+    for name in ("noise", "coarse_noise", "time"):
+        torch.testing.assert_close(draws[name], D.flow_draws(keys, 0, plain, 2)[name])
+    torch.testing.assert_close(D.flow_draws([17], 0, guide, 2)["feed_noise"], draws["feed_noise"][1:2])
+    assert not torch.allclose(D.flow_draws(keys, 1, guide, 2)["feed_noise"], draws["feed_noise"])  # seeded
+    quiet = model_config_from_dict({**MODEL, "aux": {"kind": "env_state_guide", "dim": 3}})
+    assert "feed_noise" not in D.flow_draws(keys, 0, quiet, 2)  # no noise configured: nothing drawn
 
 
 def test_state_dropout_masks_a_keyed_fraction_of_state_tokens(parts, spec):

@@ -140,3 +140,39 @@ def test_first_frame_inputs_train_export_and_serve(tmp_path, make_job, spec):
     assert runner.infer(obs, seed=0)["actions"].shape == (6, 7)
     with pytest.raises(ValueError, match="first_frame_cameras"):
         PolicyRunner.from_dir(tmp_path / "policy", spec)
+
+
+def test_the_sim_recipes_feeds_resume_to_the_uninterrupted_result(tmp_path, spec):
+    """env_state_guide with feed noise and the keypoint feed (the `sim` recipe's components): the feed noise
+    is a keyed draw of the batch, so a rerun after a fault reaches the uninterrupted run's loss."""
+    import dataclasses
+
+    from acot.configs import from_dict
+    from acot.data.spec import DatasetSpec
+    from acot.data.stats import compute_stats, lerobot_episode_source, load_stats, save_stats
+    from acot.model.config import AuxConfig, model_config_from_dict
+    from acot.train.loop import TrainJob
+    from tests.data.lerobot_fixtures import make_lerobot_dataset
+    from tests.train.conftest import MODEL, SPEC, train_config
+
+    features = {**SPEC["features"], "env_state_keys": ["object"], "env_state_dim": 3}
+    env_spec = from_dict(DatasetSpec, {**SPEC, "features": features})
+    root = make_lerobot_dataset(tmp_path / "data", env_spec, num_episodes=4, length=30)
+    save_stats(compute_stats(lerobot_episode_source(root, env_spec.chunk)), tmp_path / "stats.json")
+    stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
+    base = model_config_from_dict(MODEL)
+    model = dataclasses.replace(
+        base,
+        aux=AuxConfig(kind="env_state_guide", dim=3, feed_source="truth", feed_noise=0.4),
+        vision=dataclasses.replace(base.vision, keypoints=4, keypoint_feed=True),
+    )
+
+    def job(run: str, **changes) -> TrainJob:
+        return TrainJob(train_config(**changes), model, env_spec, root, stats, tmp_path / run)
+
+    reference = train(job("ref"), Dist())
+    with pytest.raises(InjectedFault):
+        train(job("faulty", fail_at_step=5), Dist())
+    resumed = train(job("faulty", fail_at_step=5), Dist())
+    assert resumed["resumes"] == 1 and resumed["step"] == reference["step"] == 6
+    assert resumed["loss"] == pytest.approx(reference["loss"], abs=1e-4)
