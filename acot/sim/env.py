@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import importlib.metadata
+import logging
 from typing import Any
 
 import numpy as np
@@ -200,11 +201,30 @@ def env_args(
     }
 
 
+class _DropAbsentParts(logging.Filter):
+    """robosuite's BASIC composite controller names a base and legs; for a Panda, which has neither, every env
+    built warns twice that it skips them (~270 of a suite rollout's log lines). Only those two are dropped."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "but the robot does not have this component" not in record.getMessage()
+
+
+ROBOSUITE_LOGGER = "robosuite_logs"  # robosuite.utils.log_utils.DefaultLogger's name
+
+
+def _quiet_robosuite() -> None:
+    logger = logging.getLogger(ROBOSUITE_LOGGER)
+    if not any(isinstance(f, _DropAbsentParts) for f in logger.filters):
+        logger.addFilter(_DropAbsentParts())
+
+
 def _make_robosuite_env(env_name: str, kwargs: dict[str, Any], render: RenderProfile) -> Any:
     configure_gl_backend(render)
     # Imported here, not at module level: MUJOCO_GL has to be set before robosuite loads.
     import robosuite
     from robosuite import macros
+
+    _quiet_robosuite()
 
     # Upright images (row 0 = top), so neither the dataset nor the policy has to flip them.
     macros.IMAGE_CONVENTION = "opencv"

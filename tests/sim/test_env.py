@@ -1,11 +1,12 @@
 """SimEnv on a real robosuite Lift at 32x32 (one env shared by the module: creation takes seconds)."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
 
-from acot.sim.env import ACTION_DIM, SimEnv
+from acot.sim.env import ACTION_DIM, ROBOSUITE_LOGGER, SimEnv
 from acot.sim.render import RenderProfile, configure_gl_backend
 from acot.sim.tasks import TASKS, TaskSpec, get_task
 
@@ -119,3 +120,24 @@ def test_a_second_instance_builds_the_same_scene(env, profile32):
             other.robosuite_env.sim.model.geom_size, env.robosuite_env.sim.model.geom_size
         )
         np.testing.assert_array_equal(other.reset(seed=3)["object"], env.reset(seed=3)["object"])
+
+
+def test_building_an_env_drops_only_robosuites_absent_part_warnings(profile32):
+    """Each env built warned that the Panda has no base and no legs (hundreds of lines per rollout log)."""
+    logger = logging.getLogger(ROBOSUITE_LOGGER)
+    seen: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            seen.append(record.getMessage())
+
+    handler = Keep(level=logging.DEBUG)
+    logger.addHandler(handler)
+    try:
+        with SimEnv("lift", profile32, cameras=()):
+            pass
+        logger.warning("an unrelated robosuite warning")
+    finally:
+        logger.removeHandler(handler)
+    assert not [m for m in seen if "does not have this component" in m]
+    assert "an unrelated robosuite warning" in seen
