@@ -100,7 +100,9 @@ def test_auxiliary_target_width_comes_from_the_benchmark():
     assert (
         model_config(compose(["+model.aux.feed_noise=0.2"]), dataset_spec(cfg), 9).aux.feed_source == "truth"
     )
-    assert (default.vision.keypoint_channels, default.vision.keypoint_readout) == (16, "tokens")
+    assert (default.vision.keypoint_channels, default.vision.keypoint_readout) == (16, "summary")
+    tokens = model_config(compose(["+model.vision.keypoint_readout=tokens"]), dataset_spec(cfg), 9)
+    assert (tokens.vision.keypoint_readout, tokens.vision.keypoint_feed) == ("tokens", True)
     assert default.vision.keypoint_feed
     assert default.vision.patch_size == 16  # merged into the preset's vision section, not replacing it
     off = model_config(compose(["+model.aux.kind=none", "+model.vision.keypoints=0"]), dataset_spec(cfg), 9)

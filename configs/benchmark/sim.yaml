@@ -21,10 +21,17 @@ sim:
 # The embedded recipe's model settings for this data, under the preset's and the command line's model.*
 # (pipelines/common.model_config): regress the object offsets from the prefix and feed them to the EAR and
 # action streams, trained on the true offsets + noise, run on the estimate (acot/model/aux.py), read by
-# spatial-softmax keypoint tokens with standardized heatmaps from a 16-channel conv net (acot/model/siglip.py),
-# whose coordinates are fed to the same streams as well (acot/model/feed.py).
-# README: "The keypoints as an input"; `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model
+# spatial-softmax keypoints with standardized heatmaps from a 16-channel conv net (acot/model/siglip.py), whose
+# coordinates are fed to the same streams as well (acot/model/feed.py) and reach the prefix as one summary
+# token per camera (the feed carries each keypoint to the suffix; K tokens per camera cost ~22% of a step).
+# README: "One token per camera"; `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model
 # (without keypoints there is no keypoint feed either; `+model.vision.keypoint_feed=false` drops the feed alone).
 model:
   aux: {kind: env_state_guide, feed_source: truth, feed_noise: 0.4}
-  vision: {keypoints: 16, keypoint_channels: 16, keypoint_heat: standardized, keypoint_temperature: 2.0, keypoint_feed: true}
+  vision:
+    keypoints: 16
+    keypoint_channels: 16
+    keypoint_heat: standardized
+    keypoint_temperature: 2.0
+    keypoint_feed: true
+    keypoint_readout: summary   # `+model.vision.keypoint_readout=tokens`: the 2026-12-18 morning default
