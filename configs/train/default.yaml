@@ -3,7 +3,7 @@
 # acot/train/config.py (TrainConfig, RayConfig, TrackingConfig); this file overrides what the embedded CPU
 # default (`sim` benchmark, `small` preset, 2 CPU workers, <= 15 min on a 2-core machine) needs.
 train:
-  steps: 2300                # 2300 x 32 = 74k samples: sim's recipe (keypoint tokens, ~100 samples/s on the 2026-12-15 machine) in ~13-15 min on 2 CPU workers (README)
+  steps: 2300                # 2300 x 32 = 74k samples: sim's recipe in 13 min 57 s on 2 CPU workers (93 samples/s, a fresh-clone scripts/repro, 2026-12-18; README)
   global_batch_size: 32
   micro_batch_size: null     # most samples per forward pass; gradient accumulation makes up the rest
   seed: 0
