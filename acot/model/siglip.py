@@ -157,8 +157,8 @@ class KeypointSummary(SpatialKeypoints):
     """`summary`: [b, 3, S, S] -> [b, 1, width], all 2K coordinates embedded by an MLP into one token per
     camera (the flat spatial-softmax feature of robomimic and diffusion_policy, as a token).
 
-    Cheaper than `tokens` (a `sim` step ~22% faster: K tokens per camera lengthen the prefix that the LLM
-    and every expert's attention read). Alone it lost closed-loop success, 26.7% against 54.4% (README):
+    Cheaper than `tokens` (a `sim` step ~15% less time, README: K tokens per camera lengthen the prefix that
+    the LLM and every expert's attention read). Alone it lost closed-loop success, 26.7% against 54.4% (README):
     the action expert read positions better from one token per keypoint. With `keypoint_feed`, which hands
     every keypoint's coordinates to the suffix directly, it scored higher than K tokens per camera over four
     training seeds and is `sim`'s recipe (README, "One token per camera").

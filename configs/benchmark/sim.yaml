@@ -23,7 +23,7 @@ sim:
 # action streams, trained on the true offsets + noise, run on the estimate (acot/model/aux.py), read by
 # spatial-softmax keypoints with standardized heatmaps from a 16-channel conv net (acot/model/siglip.py), whose
 # coordinates are fed to the same streams as well (acot/model/feed.py) and reach the prefix as one summary
-# token per camera (the feed carries each keypoint to the suffix; K tokens per camera cost ~22% of a step).
+# token per camera (the feed carries each keypoint to the suffix; K tokens per camera cost ~15% of a step).
 # README: "One token per camera"; `+model.aux.kind=none +model.vision.keypoints=0` is the plain ACoT model
 # (without keypoints there is no keypoint feed either; `+model.vision.keypoint_feed=false` drops the feed alone).
 model:
