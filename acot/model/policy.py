@@ -244,10 +244,14 @@ class ACoTPolicy(nn.Module):
         feed_noise: Tensor | None = None,
     ) -> None:
         cfg, b = self.cfg, obs.batch_size
-        if feed_noise is not None and (self.feed is None or feed_noise.shape != (b, cfg.aux.dim)):
+        if feed_noise is not None and self.feed is None:
             raise ValueError(
-                f"feed_noise [b, aux.dim] = {[b, cfg.aux.dim]} (got {list(feed_noise.shape)}) is the noise of "
-                f"env_state_guide's fed state: it needs model.aux.kind=env_state_guide (got {cfg.aux.kind!r})."
+                f"feed_noise is the noise of env_state_guide's fed state: it needs "
+                f"model.aux.kind=env_state_guide (got {cfg.aux.kind!r})."
+            )
+        if feed_noise is not None and feed_noise.shape != (b, cfg.aux.dim):
+            raise ValueError(
+                f"feed_noise must be [b, aux.dim] = {[b, cfg.aux.dim]}, got {list(feed_noise.shape)}."
             )
         if actions.shape != (b, cfg.action_horizon, cfg.action_dim):
             raise ValueError(

@@ -237,8 +237,13 @@ def test_given_feed_noise_the_loss_uses_no_global_rng():
         obs, actions, coarse, 2, **{k: v for k, v in draws.items() if k != "feed_noise"}
     )
     assert not torch.allclose(without["loss"], losses[0])  # else drawn from the global RNG, as before
-    with pytest.raises(ValueError, match="feed_noise"):
+    with pytest.raises(ValueError, match=r"feed_noise must be \[b, aux.dim\]"):
         policy.compute_loss(obs, actions, coarse, 2, **{**draws, "feed_noise": torch.zeros(3, DIM)})
+    plain = ACoTPolicy(tiny_config()).train()  # no fed state, so no noise for it
+    with pytest.raises(ValueError, match="needs model.aux.kind=env_state_guide"):
+        plain.compute_loss(
+            obs, actions, coarse, 2, **{k: draws[k] for k in ("noise", "coarse_noise", "time", "feed_noise")}
+        )
 
 
 def test_the_guide_feed_noise_is_drawn_in_training_only():
