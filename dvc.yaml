@@ -6,7 +6,6 @@ stages:
     cmd: >-
       acot collect benchmark=${benchmark} collect.episodes_per_task=${collect.episodes_per_task}
       collect.seed=${collect.seed} collect.grasp_yaw=${collect.grasp_yaw} collect.miss_fraction=${collect.miss_fraction}
-      collect.misplace_fraction=${collect.misplace_fraction}
       collect.workers=${collect.workers}
       output=data/raw/${benchmark} report=metrics/collect.json
     deps:
@@ -78,10 +77,9 @@ stages:
   train:
     # Resumes from runs/<benchmark>/checkpoints when they exist (same config); refuses a changed config there.
     cmd: >-
-      acot train benchmark=${benchmark} model=${model.preset} dataset=data/lerobot/${benchmark}
+      acot train benchmark=${benchmark} recipe=${recipe} dataset=data/lerobot/${benchmark}
       stats=data/stats/${benchmark}.json output=runs/${benchmark} report=metrics/train.json
-      train.steps=${train.steps} train.global_batch_size=${train.global_batch_size}
-      train.optim.lr=${train.optim.lr} train.seed=${train.seed} ray.num_workers=${ray.num_workers}
+      train.seed=${train.seed} ray.num_workers=${ray.num_workers}
     deps:
       - data/lerobot/${benchmark}
       - data/stats/${benchmark}.json
@@ -91,12 +89,13 @@ stages:
       - acot/data/normalize.py
       - acot/data/lerobot_files.py
       - pipelines/train.py
-      - pipelines/common.py  # model_config: the benchmark's model section under the preset's
+      - pipelines/common.py  # model_config: the benchmark's data-facing fields under the recipe's model
+      - pipelines/schema.py
+      - configs/recipe
       - configs/model
-      - configs/train
       - configs/benchmark
     params:
-      - model
+      - recipe
       - train
       - ray
     outs:

@@ -54,16 +54,62 @@ CONFIG_DIR = Path(os.environ.get("ACOT_CONFIG_DIR", Path(__file__).resolve().par
 
 
 def compose(overrides: list[str]):
-    """The composed (unresolved-free) config for these overrides."""
+    """The composed config for these overrides, with ``recipe`` set to the recipe group's choice."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
+    from hydra.errors import ConfigCompositionException
+    from omegaconf import open_dict
+
+    from pipelines.schema import register
 
     if not (CONFIG_DIR / "config.yaml").is_file():
         raise ValueError(
             f"no Hydra config at {CONFIG_DIR}/config.yaml; set ACOT_CONFIG_DIR to the configs/ dir"
         )
+    register()
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return hydra_compose(config_name="config", overrides=overrides)
+        try:
+            cfg = hydra_compose(config_name="config", overrides=overrides, return_hydra_config=True)
+        except ConfigCompositionException as e:
+            hint = _did_you_mean(str(e), overrides, hydra_compose)
+            if hint is None:
+                raise
+            raise ConfigCompositionException(f"{e}\n{hint}") from None
+    with open_dict(cfg):
+        cfg.recipe = str(cfg.hydra.runtime.choices.get("recipe"))
+        del cfg["hydra"]
+    return cfg
+
+
+def _did_you_mean(message: str, overrides: list[str], hydra_compose) -> str | None:
+    """For "Could not override 'model.variantt'": the closest key of the config composed without it."""
+    import difflib
+    import re
+
+    from omegaconf import DictConfig
+
+    match = re.search(r"Could not override '([^']+)'", message)
+    if match is None:
+        return None
+    bad = match.group(1)
+    rest = [o for o in overrides if not o.lstrip("+~").startswith(bad + "=")]
+    try:
+        cfg = hydra_compose(config_name="config", overrides=rest)
+    except Exception:
+        return None
+
+    def paths(node: DictConfig, prefix: str = "") -> list[str]:
+        out = []
+        for key in node:
+            path = f"{prefix}{key}"
+            child = node._get_node(key)
+            out += paths(child, path + ".") if isinstance(child, DictConfig) else [path]
+        return out
+
+    parent = bad.rpartition(".")[0]
+    options = [p for p in paths(cfg) if p.rpartition(".")[0] == parent] or paths(cfg)
+    close = difflib.get_close_matches(bad, options, n=1, cutoff=0.6)
+    return f"Did you mean {close[0]!r}?" if close else None
 
 
 def _usage() -> str:
@@ -96,7 +142,10 @@ def main(argv: list[str] | None = None) -> int:
             from omegaconf import OmegaConf
 
             overrides = [o for o in overrides if o not in ("--help", "-h")]
-            print(f"acot {command}: {(module.__doc__ or '').strip()}\n\ncomposed config:\n")
+            print(f"acot {command}: {(module.__doc__ or '').strip()}\n")
+            print(
+                "composed config (??? = not set here: the typed default or the model preset's value applies):\n"
+            )
             print(OmegaConf.to_yaml(compose(overrides)))
             return 0
         result = module.main(compose(overrides))

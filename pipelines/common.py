@@ -10,13 +10,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from acot.configs import from_dict
 from acot.data.spec import DatasetSpec
+from pipelines.schema import strip_unset
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
 def plain(node: Any) -> Any:
-    """A resolved, plain-Python copy of a config node."""
-    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+    """A resolved, plain-Python copy of a config node, without the leaves nothing has set (pipelines/schema.py):
+    building the typed config from it applies the dataclass's defaults (or the preset's) to those."""
+    if not isinstance(node, DictConfig):
+        return node
+    return strip_unset(OmegaConf.to_container(node, resolve=True, throw_on_missing=False))
 
 
 def dataset_spec(cfg: DictConfig) -> DatasetSpec:
@@ -39,63 +43,46 @@ def required_path(cfg: DictConfig, key: str, *, exists: bool = False, example: s
 
 
 def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
-    """The model config with its data-facing fields taken from the benchmark, the single source of truth.
+    """The model config: the recipe's preset and method options (and the command line's `model.*`), with its
+    data-facing fields taken from the benchmark, the single source of truth.
 
-    Presets describe network sizes; action dim, horizons (H, H_ref) and the state input come from the
-    benchmark's DatasetSpec (and the state width from its statistics). An explicit `model.<field>=` override
-    that disagrees with the benchmark is an error rather than a silent mismatch between data and model.
-    A benchmark's own `model:` section (e.g. `sim`'s environment-state target) sits under the preset's and the
-    command line's `model.*` values, so `+model.aux.kind=none` still turns it off (a different `aux.kind` from
-    the command line drops the benchmark's whole `aux` section).
-    The cameras default to the benchmark's inputs (a third camera is not silently dropped; first-frame inputs
-    included); `model.image_keys=` may still pick a subset.
+    Presets describe network sizes; action dim, horizons (H, H_ref), the state input, the cameras and the
+    width of the environment state the conditioning trains on come from the benchmark's DatasetSpec (the
+    state width from its statistics; None before they exist: the preset's then). An explicit `model.<field>=`
+    that disagrees with the benchmark is an error rather than a silent mismatch between data and model, and
+    so is a recipe whose conditioning needs a feature the benchmark does not record.
     """
     from acot.model.config import model_config_from_dict
 
-    bench, line = plain(cfg.benchmark.get("model")) or {}, plain(cfg.model) or {}
-    line_kind = (line.get("aux") or {}).get("kind")
-    if line_kind is not None and line_kind != (bench.get("aux") or {}).get("kind"):
-        # the benchmark's aux settings belong to its kind (sim's feed_source / feed_noise to env_state_guide):
-        # another kind from the command line starts from that kind's defaults
-        bench = {k: v for k, v in bench.items() if k != "aux"}
-    line_vision = line.get("vision") or {}
-    if line_vision.get("keypoints") == 0 and "keypoint_feed" not in line_vision:
-        # likewise the benchmark's keypoint feed belongs to its keypoints: `+model.vision.keypoints=0` drops it
-        bench = {
-            **bench,
-            "vision": {k: v for k, v in (bench.get("vision") or {}).items() if k != "keypoint_feed"},
-        }
-    node = plain(OmegaConf.merge(bench, line))
-    derived = {
+    node = plain(cfg.model) or {}
+    derived: dict[str, Any] = {
         "action_dim": spec.action_space.dim,
         "action_horizon": spec.chunk.action_horizon,
         "ref_horizon": spec.chunk.ref_horizon,
     }
-    if spec.use_state:
-        if not state_dim:
-            raise ValueError(
-                f"benchmark {spec.name} feeds state (spec.use_state) but the statistics have none"
-            )
+    if spec.use_state and state_dim is not None:
         derived["state_dim"] = state_dim
-    clash = {k: (node[k], v) for k, v in derived.items() if k in node and node[k] != v}
+    conditioning = dict(node.get("conditioning") or {})
+    if conditioning.get("kind", "none") != "none":
+        if not spec.features.env_state_keys:
+            recipe = cfg.get("recipe", None)
+            raise ValueError(
+                f"recipe {recipe} conditions on observation.environment_state (model.conditioning.kind="
+                f"{conditioning['kind']}), which benchmark {spec.name} does not record "
+                f"(spec.features.env_state_keys); use recipe={spec.name} or recipe=sim_plain, or set "
+                "model.conditioning.kind=none"
+            )
+        derived["conditioning"] = {**conditioning, "env_state_dim": spec.features.env_state_dim}
+    clash = {
+        k: (node[k], v) for k, v in derived.items() if k in node and node[k] != v and k != "conditioning"
+    }
+    if "env_state_dim" in conditioning and conditioning["env_state_dim"] != spec.features.env_state_dim:
+        clash["conditioning.env_state_dim"] = (conditioning["env_state_dim"], spec.features.env_state_dim)
     if clash:
         k, (ours, theirs) = next(iter(clash.items()))
         raise ValueError(f"model.{k}={ours} contradicts benchmark {spec.name} ({theirs}); drop the override")
-    aux = dict(node.get("aux") or {})
-    if aux.get("kind", "none") != "none":  # the auxiliary target's width is the dataset's, like the state's
-        if not spec.features.env_state_keys:
-            raise ValueError(
-                f"model.aux.kind={aux['kind']} needs observation.environment_state, which benchmark {spec.name} "
-                "does not declare (spec.features.env_state_keys); set model.aux.kind=none"
-            )
-        if aux.setdefault("dim", spec.features.env_state_dim) != spec.features.env_state_dim:
-            raise ValueError(
-                f"model.aux.dim={aux['dim']} contradicts benchmark {spec.name} "
-                f"(env_state_dim {spec.features.env_state_dim}); drop the override"
-            )
-        node["aux"] = aux
     state_mode = node.get("state_mode", "continuous" if spec.use_state else "none")
-    image_keys = node.get("image_keys", list(spec.features.input_image_features))
+    image_keys = node.get("image_keys", list(spec.features.image_features))
     return model_config_from_dict({**node, **derived, "state_mode": state_mode, "image_keys": image_keys})
 
 

@@ -1,4 +1,5 @@
-"""Parameter counts of a model preset under its freezing config: `acot model-info model=<preset>` (JSON)."""
+"""Parameter counts of the recipe's model under its freezing config, as JSON: `acot model-info [model=<preset>]
+[model.<field>=...]` (the data-facing fields come from the benchmark, as in training)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,10 @@ import json
 
 from omegaconf import DictConfig
 
-from pipelines.common import plain
+from pipelines.common import dataset_spec, model_config
 
 
 def main(cfg: DictConfig) -> None:
-    from acot.model.config import model_config_from_dict
     from acot.model.info import model_info
 
-    print(json.dumps(model_info(model_config_from_dict(plain(cfg.model))), indent=2))
+    print(json.dumps(model_info(model_config(cfg, dataset_spec(cfg), None)), indent=2))

@@ -22,6 +22,7 @@ from acot.configs import from_dict, to_dict
 from acot.eval.openloop import OpenLoopConfig, evaluate_openloop
 from acot.eval.policy_runner import PolicyRunner
 from acot.jsonio import write_json
+from acot.train.config import TrainConfig
 from pipelines.common import dataset_spec, plain, required_path, tracking_config
 from pipelines.serve import policy_settings
 
@@ -52,7 +53,13 @@ def _log_mlflow(cfg: DictConfig, output: Path, name: str, settings: dict, metric
 
 def main(cfg: DictConfig) -> int:
     spec = dataset_spec(cfg)
-    openloop = from_dict(OpenLoopConfig, plain(cfg.openloop), "openloop")
+    settings = plain(cfg.openloop)
+    train = from_dict(TrainConfig, plain(cfg.train), "train")  # the split the training run held out
+    if settings.get("val_fraction") is None:
+        settings["val_fraction"] = train.data.val_fraction
+    if settings.get("split_seed") is None:
+        settings["split_seed"] = train.seed
+    openloop = from_dict(OpenLoopConfig, settings, "openloop")
     policy_dir = required_path(cfg, "policy", exists=True, example="runs/agibot_g1/policy").resolve()
     dataset = required_path(cfg, "dataset", exists=True, example="data/lerobot/agibot_g1").resolve()
     output = required_path(cfg, "output", example="metrics/openloop.json")

@@ -21,12 +21,11 @@ from omegaconf import DictConfig
 
 from acot.configs import from_dict, to_dict
 from acot.eval.metrics import summarize
-from acot.eval.policy_runner import PolicySource, check_first_frames
+from acot.eval.policy_runner import PolicySource
 from acot.eval.results import ResultLog
-from acot.eval.rollout import RolloutConfig, evaluate
+from acot.eval.rollout import RolloutConfig, run_rollouts
 from acot.eval.suites import build_suite
 from acot.jsonio import write_json
-from acot.model.weights import load_policy_config
 from pipelines.common import dataset_spec, plain, required_path, tracking_config, weights_digest
 from pipelines.serve import policy_settings
 
@@ -141,8 +140,6 @@ def main(cfg: DictConfig) -> int:
         fingerprint.update(server=_server_fingerprint(rollout.server, spec))
     if rollout.method == "policy":
         policy_dir = required_path(cfg, "policy", exists=True, example="runs/sim/policy").resolve()
-        # before Ray, where the error is plain
-        check_first_frames(load_policy_config(policy_dir).image_keys, spec)
         inference, safety = policy_settings(cfg)
         policy = PolicySource(str(policy_dir), spec, inference, safety)
         fingerprint.update(
@@ -168,7 +165,7 @@ def main(cfg: DictConfig) -> int:
 
         ray.init(address="local", num_cpus=max(rollout.workers, os.cpu_count() or 1), include_dashboard=False)
     try:
-        results = evaluate(
+        results = run_rollouts(
             suite,
             rollout,
             log_file,

@@ -2,10 +2,11 @@
 train.steps=N [train.fail_at_step=K] [ray.num_workers=W]`.
 
 Writes `<output>/policy/` (EMA weights + config + norm stats: what `rollout` and `serve` load),
-`<output>/metrics.json` (final step, final losses, samples/s, resumes, wall time; also copied to `report=`
-when given) and `<output>/loss_curves.png`, and records one MLflow run (params = the resolved config,
-metrics per log interval, artifacts: config, loss curves, policy). Running the same command again with the same
-output directory resumes from its latest checkpoint and continues the same MLflow run.
+`<output>/metrics.json` (final step, final losses, samples/s, resumes, wall time, the pi0.5 mapping report
+when `model.init` is set; also copied to `report=` when given) and `<output>/loss_curves.png`, and records one
+MLflow run (params = the effective config, metrics per log interval, artifacts: config, loss curves, policy).
+Running the same command again with the same output directory resumes from its latest checkpoint and continues
+the same MLflow run.
 """
 
 from __future__ import annotations
@@ -20,12 +21,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from acot.configs import from_dict
 from acot.data import lerobot_files
-from acot.data.spec import ENV_STATE
 from acot.data.stats import load_stats
 from acot.jsonio import write_json
 from acot.train.config import RayConfig, TrackingConfig, TrainConfig
-from acot.train.data import check_env_state
-from acot.train.loop import TrainJob
+from acot.train.data import EXTRA_FEATURES, check_extras
+from acot.train.loop import INIT_REPORT, TrainJob, check_init
 from pipelines.common import (
     PROJECT_ROOT,
     dataset_spec,
@@ -48,6 +48,32 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _init_summary(run_dir: Path) -> dict | None:
+    """What metrics.json keeps of the pi0.5 mapping report: the checkpoint, the counts and every fault (the
+    full lists, loaded and new parameters included, are in <run>/init_report.json and MLflow)."""
+    path = run_dir / INIT_REPORT
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text())
+    keep = ("checkpoint", "counts", "missing", "unexpected", "mismatched")
+    return {k: report[k] for k in keep}
+
+
+def effective_config(cfg: DictConfig, job: TrainJob) -> dict:
+    """The composed config with every typed section at the values the run uses (defaults and the preset
+    filled in), so the run's config.yaml and MLflow params name each value, not `???`."""
+    from acot.configs import to_dict
+    from acot.model.config import model_config_to_dict
+
+    out = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False)
+    out["model"] = {"preset": cfg.model.get("preset"), **model_config_to_dict(job.model)}
+    out["train"] = to_dict(job.train)
+    out["benchmark"]["spec"] = {k: v for k, v in to_dict(job.spec).items() if k != "name"}
+    out["ray"] = to_dict(from_dict(RayConfig, plain(cfg.ray), "ray"))
+    out["mlflow"] = to_dict(tracking_config(cfg))
+    return out
+
+
 def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
     """Typed configs from the composed Hydra config (every user error surfaces here, before Ray starts)."""
     spec = dataset_spec(cfg)
@@ -56,7 +82,10 @@ def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
     output = required_path(cfg, "output", example="runs/sim").resolve()
     loaded = load_stats(stats)
     state_stats = loaded.get("state")
+    if spec.use_state and state_stats is None:
+        raise ValueError(f"benchmark {spec.name} feeds state (spec.use_state) but {stats} has none")
     model = model_config(cfg, spec, None if state_stats is None else len(state_stats["mean"]))
+    check_init(model)
     train = from_dict(TrainConfig, plain(cfg.train), "train")
     ray_cfg = from_dict(RayConfig, plain(cfg.ray), "ray")
     train.batch_layout(ray_cfg.num_workers)  # the global batch must split over the workers
@@ -65,10 +94,9 @@ def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
         log.warning(
             "benchmark %s provides state but model.state_mode=none: the policy will ignore it", spec.name
         )
-    if model.aux.kind != "none":  # fail here, not inside the Ray workers
-        feature = lerobot_files.load_info(dataset).get("features", {}).get(ENV_STATE)
-        env_dim = None if feature is None else int(feature["shape"][0])
-        check_env_state(model, dataset, env_dim, "env_state" in loaded)
+    features = lerobot_files.load_info(dataset).get("features", {})  # fail here, not in the Ray workers
+    widths = {e: int(features[f]["shape"][0]) for e, f in EXTRA_FEATURES.items() if f in features}
+    check_extras(model, dataset, widths, set(loaded))
     norm_stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in loaded.items()}
     job = TrainJob(train, model, spec, dataset, norm_stats, output, ray_cfg.parallel, tracking.tracking_uri)
     return job, ray_cfg, tracking
@@ -84,9 +112,16 @@ def main(cfg: DictConfig) -> None:
     job, ray_cfg, tracking = build_job(cfg)
     run_dir = Path(job.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
+    resolved = effective_config(cfg, job)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
-    tags = {"dvc_stage": "train", "git_commit": _git_commit(), "benchmark": job.spec.name}
+    tags = {
+        "dvc_stage": "train",
+        "git_commit": _git_commit(),
+        "benchmark": job.spec.name,
+        "recipe": str(cfg.recipe),
+        "model_preset": str(cfg.model.get("preset")),
+        "variant": job.model.variant,
+    }
     run_id = T.start_run(
         tracking.tracking_uri, tracking.experiment, run_dir, ray_cfg.run_name or run_dir.name, resolved, tags
     )
@@ -110,13 +145,14 @@ def main(cfg: DictConfig) -> None:
         "loss": result.get("loss"),
         "action_flow": result.get("action_flow"),
         "ear_flow": result.get("ear_flow"),
-        "aux": result.get("aux") if job.model.aux.kind != "none" else None,
+        "aux": result.get("aux") if job.model.conditioning.extras else None,
         "samples_per_s": result.get("samples_per_s"),
         "resumes": result["resumes"],
         "train_seconds": result["train_seconds"],
         "wall_seconds": wall,
         "num_workers": ray_cfg.num_workers,
         "mlflow_run_id": run_id,
+        "init": _init_summary(run_dir),  # the pi0.5 mapping report (model.init), else None
     }
     write_json(run_dir / "metrics.json", metrics)
     if cfg.get("report"):
@@ -128,6 +164,7 @@ def main(cfg: DictConfig) -> None:
             (None, run_dir / "config.yaml"),
             (None, curves),
             (None, run_dir / "metrics.json"),
+            *([(None, run_dir / INIT_REPORT)] if (run_dir / INIT_REPORT).is_file() else []),
             ("policy", run_dir / "policy"),
         ],
     )

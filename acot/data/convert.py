@@ -32,8 +32,9 @@ class ConvertConfig:
     repo_id: str = "local/dataset"
     workers: int = 2  # parallel Ray tasks (one raw file each); 1 converts in-process
     # Camera video encoding (LeRobot's defaults: libsvtav1, yuv420p, crf 30). At 64 px those move a 4x4 px
-    # object's centroid by ~0.8 px and halve its colour resolution, so configs/config.yaml stores H.264 4:4:4
-    # at crf 0 (lossless up to the RGB->YUV rounding, 4.4x the bytes: 1.7 KB per 64 px frame).
+    # object's centroid by a good fraction of a pixel and halve its colour resolution, so configs/config.yaml
+    # stores H.264 4:4:4 at crf 0 (lossless up to the RGB->YUV rounding, for several times the bytes; the
+    # measured shift and frame sizes: docs/data.md, docs/experiments/sim-log.md).
     video_codec: str = "libsvtav1"
     pix_fmt: str = "yuv420p"
     crf: int | None = 30  # None: the codec's default

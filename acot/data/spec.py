@@ -11,7 +11,6 @@ EAR), s = ``ref_stride``; the coarse chunk is a[t : t + (H_ref - 1) * s + 1 : s]
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -20,7 +19,6 @@ ACTION = "action"
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"  # privileged simulator state: a training target, never an input
 IMAGE_PREFIX = "observation.images."
-FIRST_FRAME_SUFFIX = "_first"  # observation.images.<camera>_first: that camera at the episode's first frame
 
 ActionKind = Literal["delta_eef", "absolute_eef", "absolute_joint"]
 GripperEncoding = Literal["pm1", "binary01", "width"]
@@ -119,14 +117,7 @@ class FeatureMap:
     are raw obs keys concatenated in order into ``observation.state`` (empty: the benchmark has no state).
     ``env_state_keys`` are concatenated into ``observation.environment_state`` (LeRobot's name for the scene's
     state), zero-padded to ``env_state_dim`` so tasks with different objects share one feature; the model only
-    ever trains on it (``model.aux``), so a dataset without it serves every policy.
-
-    ``first_frame_cameras`` names cameras whose image at the episode's first frame is one more policy input,
-    ``observation.images.<camera>_first``, beside the current one: a memoryless policy otherwise cannot know
-    where an object is while the arm hides it (on `sim` Stack the green cube is hidden in both cameras in a
-    third of the carry's frames; there, with 135 demos, it made the policy worse: README). Derived where the
-    frames are read (training data, evaluation envs), never stored; a client of `acot serve` sends it like any
-    camera.
+    ever trains on it (``model.conditioning``), so a dataset without it serves every policy.
     """
 
     cameras: dict[str, str] = field(
@@ -137,7 +128,6 @@ class FeatureMap:
     task_attr: str | None = None  # data.attrs key holding the instruction; None: problem_info JSON
     env_state_keys: tuple[str, ...] = ()
     env_state_dim: int | None = None  # width after zero padding; needed with env_state_keys
-    first_frame_cameras: tuple[str, ...] = ()
 
     def __post_init__(self):
         _one_of("features.image_fix", self.image_fix, _IMAGE_FIXES)
@@ -154,38 +144,11 @@ class FeatureMap:
         names = list(self.cameras.values())
         if len(set(names)) != len(names):
             raise ValueError(f"features.cameras maps two raw keys to the same camera name: {names}")
-        object.__setattr__(self, "first_frame_cameras", tuple(self.first_frame_cameras))
-        unknown = [c for c in self.first_frame_cameras if c not in names]
-        if unknown or len(set(self.first_frame_cameras)) != len(self.first_frame_cameras):
-            raise ValueError(
-                f"features.first_frame_cameras={list(self.first_frame_cameras)} must list distinct camera names "
-                f"of features.cameras ({names}); {unknown or 'duplicates'} are not"
-            )
-        clash = [c + FIRST_FRAME_SUFFIX for c in self.first_frame_cameras if c + FIRST_FRAME_SUFFIX in names]
-        if clash:
-            raise ValueError(f"cameras {clash} clash with the derived first-frame inputs; rename them")
 
     @property
     def image_features(self) -> tuple[str, ...]:
         """The cameras the dataset stores."""
         return tuple(IMAGE_PREFIX + name for name in self.cameras.values())
-
-    @property
-    def first_frame_features(self) -> dict[str, str]:
-        """Derived input -> the stored camera it is the episode's first frame of."""
-        return {IMAGE_PREFIX + c + FIRST_FRAME_SUFFIX: IMAGE_PREFIX + c for c in self.first_frame_cameras}
-
-    @property
-    def input_image_features(self) -> tuple[str, ...]:
-        """What a policy of this benchmark sees: the stored cameras, then the first-frame ones."""
-        return self.image_features + tuple(self.first_frame_features)
-
-    def sources(self, inputs: Iterable[str]) -> tuple[str, ...]:
-        """The stored cameras that these policy image inputs read, in stored order: a first-frame input
-        reads its camera (at the episode's start), and inputs the dataset does not store read nothing."""
-        first = self.first_frame_features
-        read = {first.get(key, key) for key in inputs}
-        return tuple(key for key in self.image_features if key in read)
 
 
 @dataclass(frozen=True)

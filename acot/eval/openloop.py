@@ -107,18 +107,9 @@ def evaluate_openloop(
                 grip_total += int(valid.sum())
 
     batch, seeds = [], []
-    first_frames: dict[int, dict[str, np.ndarray]] = {}  # episode -> its first-frame inputs (FeatureMap)
     for i in range(0, len(dataset), cfg.stride):
         item = dataset[i]
         obs = {key: _to_uint8_hwc(item[key]) for key in spec.features.image_features}
-        if spec.features.first_frame_cameras:
-            episode = int(item["episode_index"])
-            if episode not in first_frames:  # the subset holds whole episodes, contiguous
-                start = dataset[i - int(item["frame_index"])]
-                first_frames[episode] = {
-                    k: _to_uint8_hwc(start[src]) for k, src in spec.features.first_frame_features.items()
-                }
-            obs.update(first_frames[episode])
         if STATE in item:
             obs[STATE] = np.asarray(item[STATE], np.float32)
         obs["prompt"] = item["task"]

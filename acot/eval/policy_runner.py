@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from acot.data.normalize import Normalizer
-from acot.data.spec import FIRST_FRAME_SUFFIX, IMAGE_PREFIX, STATE, DatasetSpec
+from acot.data.spec import STATE, DatasetSpec
 from acot.model.config import ModelConfig, model_config_to_dict
 from acot.model.observation import Observation
 from acot.model.tokenizer import PromptTokenizer, build_tokenizer
@@ -64,19 +64,6 @@ class InferenceConfig:
         return self.device
 
 
-def check_first_frames(image_keys: Sequence[str], spec: DatasetSpec) -> None:
-    """A policy trained with first-frame inputs (FeatureMap.first_frame_cameras) needs a benchmark config
-    that derives them, else every request would miss an image."""
-    derived = [k for k in image_keys if k.endswith(FIRST_FRAME_SUFFIX) and k.startswith(IMAGE_PREFIX)]
-    missing = [k for k in derived if k not in spec.features.input_image_features]
-    if missing:
-        cams = [k[len(IMAGE_PREFIX) : -len(FIRST_FRAME_SUFFIX)] for k in derived]
-        raise ValueError(
-            f"the policy takes {missing} (an episode's first frame), which benchmark {spec.name!r} does not "
-            f"derive; pass benchmark.spec.features.first_frame_cameras=[{','.join(cams)}] as in training"
-        )
-
-
 class PolicyRunner:
     def __init__(
         self,
@@ -97,7 +84,6 @@ class PolicyRunner:
                 f"the policy predicts {model_cfg.action_dim} action dims but benchmark {spec.name!r} has "
                 f"{spec.action_space.dim}; serve it with the benchmark it was trained on"
             )
-        check_first_frames(model_cfg.image_keys, spec)
         if action_steps < 1 or ear_steps < 1:
             raise ValueError(f"action_steps and ear_steps must be >= 1, got {action_steps}, {ear_steps}")
         self.uses_state = model_cfg.state_mode != "none"
@@ -214,7 +200,9 @@ class PolicyRunner:
             result: dict[str, Any] = {"actions": clamped, "safety": report.to_dict()}
             if coarse is not None:
                 result["coarse_actions"] = coarse[i].astype(np.float32)
-            if estimate is not None:  # the policy's reading of observation.environment_state (model.aux)
+            if (
+                estimate is not None
+            ):  # the policy's reading of observation.environment_state (model.conditioning)
                 result["env_state"] = estimate[i].astype(np.float32)
             results.append(result)
         return results

@@ -1,7 +1,7 @@
 """Closed-loop evaluation: Ray env actors stepping simulators, one batched policy actor, resumable results.
 
     log = ResultLog(run_dir / "episodes.jsonl", fingerprint)
-    results = evaluate(suite, RolloutConfig(episodes=30, workers=2), log, policy=make_runner, space=..., horizon=10)
+    results = run_rollouts(suite, RolloutConfig(episodes=30, workers=2), log, policy=make_runner, space=..., horizon=10)
     metrics = summarize(results)
 
 Layout (workers=K):
@@ -286,7 +286,7 @@ class LocalBatchCall:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def evaluate(
+def run_rollouts(
     suite: Suite,
     cfg: RolloutConfig,
     log: ResultLog,
@@ -326,7 +326,7 @@ def evaluate(
             finally:
                 worker.close()
         else:
-            _evaluate_ray(todo, cfg, log, worker_args, policy, remote, video_dir, video_key, bar)
+            _rollouts_on_ray(todo, cfg, log, worker_args, policy, remote, video_dir, video_key, bar)
     finally:
         bar.close()
     missing = [e.key for e in episodes if e.key not in log]
@@ -334,7 +334,7 @@ def evaluate(
     return [log.results[e.key] for e in episodes]
 
 
-def _evaluate_ray(
+def _rollouts_on_ray(
     todo: deque[EpisodeSpec],
     cfg: RolloutConfig,
     log: ResultLog,
@@ -349,7 +349,7 @@ def _evaluate_ray(
     from ray.exceptions import RayActorError
 
     if not ray.is_initialized():
-        raise RuntimeError("evaluate(workers > 0) runs on Ray: call ray.init() first (or use workers=0)")
+        raise RuntimeError("run_rollouts(workers > 0) runs on Ray: call ray.init() first (or use workers=0)")
     policy_actor = None
     if cfg.method == "policy":
         gpus = cfg.policy_gpus

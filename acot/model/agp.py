@@ -3,9 +3,9 @@
 Guidance sources (keys of the `guides` dict): "explicit" = Z_ex, the coarse trajectory embedded by the EAR's
 `in_proj` [b, H_ref, w_ear]; "implicit" = Z_im, the IAR tokens [b, L, w_act]. With both, each cross-attention
 result s is concatenated with the action tokens and projected 2w -> w, the two branches are concatenated
-and fused by self-attention (2w -> w). With one source the fusion is an MLP over concat(action, s).
-The variant picks the module (`build_guidance`); the policy never branches on it. `agp.skip` wraps it as
-tokens + guidance(tokens) (`Skip`), an identity path at initialisation for models trained from scratch.
+and fused by self-attention (2w -> w). With one source the fusion is the official "MLP" over
+concat(action, s): three Linear layers without activations, i.e. one linear map in a factored form.
+The variant picks the module (`build_guidance`); the policy never branches on it.
 """
 
 from __future__ import annotations
@@ -62,14 +62,9 @@ class SingleGuidance(nn.Module):
         super().__init__()
         self.source = source
         self.attn = GuidanceAttention(width, context_dim, width, width, num_heads)
-        # The official MLP stacks three Linear layers without activations (a single linear map); SiLU
-        # between them makes it an actual MLP at the same parameter count.
+        # As officially: three Linear layers without activations between them (one linear map, factored).
         self.fusion = nn.Sequential(
-            nn.Linear(2 * width, width),
-            nn.SiLU(),
-            nn.Linear(width, width),
-            nn.SiLU(),
-            nn.Linear(width, width),
+            nn.Linear(2 * width, width), nn.Linear(width, width), nn.Linear(width, width)
         )
 
     def forward(self, tokens: Tensor, guides: dict[str, Tensor]) -> Tensor:  # tokens [b, H, w]
@@ -101,17 +96,6 @@ class DualGuidance(nn.Module):
         return self.fusion(fused, fused)
 
 
-class Skip(nn.Module):
-    """tokens + inner(tokens, guides): the guidance as a residual update of the action tokens."""
-
-    def __init__(self, inner: nn.Module):
-        super().__init__()
-        self.inner = inner
-
-    def forward(self, tokens: Tensor, guides: dict[str, Tensor]) -> Tensor:
-        return tokens + self.inner(tokens, guides)
-
-
 def build_guidance(cfg: ModelConfig) -> nn.Module:
     width, heads = cfg.action_expert.width, cfg.agp.num_heads
     builders = {
@@ -120,5 +104,4 @@ def build_guidance(cfg: ModelConfig) -> nn.Module:
         "iar": lambda: SingleGuidance("implicit", width, width, heads),
         "ear_iar": lambda: DualGuidance(width, cfg.ear_expert.width, heads),
     }
-    guidance = builders[cfg.variant]()
-    return Skip(guidance) if cfg.agp.skip and cfg.variant != "baseline" else guidance
+    return builders[cfg.variant]()

@@ -16,14 +16,11 @@ from typing import Any
 
 VARIANTS = ("baseline", "ear", "iar", "ear_iar")
 STATE_MODES = ("none", "discrete", "continuous")
-VISION_STEMS = ("patch", "conv")
-KEYPOINT_READOUTS = ("tokens", "summary")
-KEYPOINT_HEATS = ("standardized", "raw")
 EXTRACTORS = ("downsample", "learnable_queries", "attention_pooling")
 TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
-AUX_KINDS = ("none", "env_state", "env_state_token", "env_state_guide")
-FEED_SOURCES = ("estimate", "truth")
+CONDITIONINGS = ("none", "object_state")
+INIT_ALLOWANCES = ("missing", "shape_mismatch", "unexpected")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
@@ -89,64 +86,8 @@ class VisionConfig:
     depth: int = 27
     mlp_dim: int = 4304
     num_heads: int = 16
-    # patch: SigLIP's one strided convolution (the layout PaliGemma weights load into); conv: 3x3 stride-2
-    # convolutions down to the same token grid (Xiao et al. 2021, "Early convolutions help transformers see
-    # better"), for towers trained from scratch on little data, where a patch stem learns slowly.
-    stem: str = "patch"
-    # Channels of the conv stem's first layer, doubled per layer up to `width`. Its first two layers run at
-    # 32x32 and 16x16 for 64 px images, so they set most of its cost (16: ~2.5x cheaper than 32 on CPU).
-    stem_channels: int = 32
-    # Spatial-softmax keypoint tokens appended to each camera's grid (0: none, as in SigLIP): a small
-    # full-resolution conv net's heatmaps reduced to expected image coordinates (Levine et al. 2016), so a
-    # tower trained from scratch gets object positions at sub-patch precision from the first steps.
-    keypoints: int = 0
-    # Width of the keypoint conv net. Its two 3x3 layers run at half resolution, so their cost grows with its
-    # square: forward + backward for 32 images of 64 px on one busy core, ~25 ms at 16, ~65-85 ms at 32.
-    keypoint_channels: int = 32
-    # How the keypoints enter the tower (acot/model/siglip.py): `tokens`, one per keypoint (K per camera);
-    # `summary`, one token per camera embedding all 2K coordinates.
-    keypoint_readout: str = "tokens"
-    # What the spatial softmax of each keypoint sees (acot/model/siglip.py): `raw`, the maps as the net gives
-    # them (Levine et al.), nearly flat over 32x32 positions at initialisation and, in 3 of 4 `sim` seeds,
-    # to the end; `standardized`, each map shifted and scaled to zero mean and unit variance over its pixels,
-    # so softmax(temperature * map) starts peaked whatever the net's scale. Over three `sim` seeds the two
-    # scored the same mean (README, "Keypoints that never moved"), so `raw` is the library default; `sim`'s
-    # recipe uses `standardized` with aux.kind=env_state_guide (configs/benchmark/sim.yaml).
-    keypoint_heat: str = "raw"
-    # The softmax temperature at initialisation (learned after): 1 for raw maps; 2 on standardized ones gives
-    # entropy ~log(n) - 2, the sharpness the best raw seed reached by itself.
-    keypoint_temperature: float = 1.0
-    # Also add every camera's keypoint coordinates to the action and EAR streams' tokens and adaRMS conditions
-    # (acot/model/feed.py), the observation conditioning of diffusion_policy's denoiser: the positions reach the
-    # suffix without an attention read over the prefix. Trained end to end by the flow losses. Off by default
-    # (the official model); `sim`'s recipe turns it on (README, "The keypoints as an input").
-    keypoint_feed: bool = False
 
     def __post_init__(self) -> None:
-        _check_choice("vision.stem", self.stem, VISION_STEMS)
-        if not isinstance(self.keypoint_feed, bool):
-            raise ValueError(f"vision.keypoint_feed must be true or false, got {self.keypoint_feed!r}")
-        if self.keypoint_feed and self.keypoints < 1:
-            raise ValueError(
-                "vision.keypoint_feed=true feeds the keypoints' coordinates to the suffix, so it needs keypoints: "
-                "set vision.keypoints (e.g. 16) or vision.keypoint_feed=false"
-            )
-        _check_choice("vision.keypoint_readout", self.keypoint_readout, KEYPOINT_READOUTS)
-        _check_choice("vision.keypoint_heat", self.keypoint_heat, KEYPOINT_HEATS)
-        if not self.keypoint_temperature > 0:
-            raise ValueError(
-                f"vision.keypoint_temperature={self.keypoint_temperature}: the initial softmax temperature "
-                "must be > 0 (2.0 for standardized heatmaps, 1.0 for raw ones)"
-            )
-        if self.keypoints < 0:
-            raise ValueError(
-                f"vision.keypoints={self.keypoints}: use 0 (no keypoint tokens) or a count such as 16"
-            )
-        if self.stem == "conv" and (self.patch_size < 2 or self.patch_size & (self.patch_size - 1)):
-            raise ValueError(
-                f"vision.stem=conv halves the resolution per layer, so vision.patch_size must be a power of 2 "
-                f"(got {self.patch_size}); use 8 or 16, or stem=patch"
-            )
         _check_positive(
             "VisionConfig",
             patch_size=self.patch_size,
@@ -154,8 +95,6 @@ class VisionConfig:
             depth=self.depth,
             mlp_dim=self.mlp_dim,
             num_heads=self.num_heads,
-            stem_channels=self.stem_channels,
-            keypoint_channels=self.keypoint_channels,
         )
         if self.width % self.num_heads:
             raise ValueError(
@@ -195,7 +134,9 @@ class IARConfig:
     extractor: str = "downsample"
     kv_downsample_ratio: int = 2  # downsample: attention width = head_dim / ratio (official 2)
     projector_group_size: int = 3  # consecutive layers sharing one set of q/k/v/out projectors
-    num_queries: int = 1  # learned queries per layer (official: 1 for downsample, 8 for learnable_queries)
+    # learned queries per layer; None: the official count of the extractor (1 for downsample, 8 for
+    # learnable_queries; attention_pooling's one query is the mean of the layer's keys)
+    num_queries: int | None = None
     num_heads: int = 8
 
     def __post_init__(self) -> None:
@@ -204,9 +145,17 @@ class IARConfig:
             "IARConfig",
             kv_downsample_ratio=self.kv_downsample_ratio,
             projector_group_size=self.projector_group_size,
-            num_queries=self.num_queries,
             num_heads=self.num_heads,
         )
+        if self.num_queries is not None:
+            _check_positive("IARConfig", num_queries=self.num_queries)
+
+    @property
+    def queries(self) -> int:
+        """Learned queries per layer."""
+        if self.num_queries is not None:
+            return self.num_queries
+        return 8 if self.extractor == "learnable_queries" else 1
 
 
 @dataclass(frozen=True)
@@ -214,12 +163,6 @@ class AGPConfig:
     """Action-Guided Prediction: cross-attention of noisy action tokens to Z_ex / Z_im, then fusion."""
 
     num_heads: int = 4
-    # Add the action tokens back after the fusion (tokens + fusion(...)). The official fusion has no such
-    # path: its freshly initialised projections and the self-attention over the H action tokens (uniform at
-    # init) hand the expert a near-constant input ~3,600x smaller (at the small width), so an expert trained
-    # from scratch first has to relearn which noisy action is which. Off by default: on `sim` it lowered
-    # the held-out action loss but not closed-loop success (README, "Samples per CPU-minute").
-    skip: bool = False
 
     def __post_init__(self) -> None:
         _check_positive("AGPConfig", num_heads=self.num_heads)
@@ -251,64 +194,65 @@ class FlowConfig:
 
 
 @dataclass(frozen=True)
-class AuxConfig:
-    """Environment-state targets (acot/model/aux.py): `env_state` regresses the dataset's
-    observation.environment_state (privileged simulator state, `dim` wide) from the prefix K/V (training
-    only); `env_state_token` estimates it from the image tokens and feeds the estimate as a prefix token;
-    `env_state_guide` regresses it like `env_state` and feeds the estimate to the EAR and action streams."""
+class ConditioningConfig:
+    """A conditioning extension beside the ACoT components (acot/model/conditioning.py), chosen by the recipe.
+
+    `none` is the official model; `object_state` (the embedded `sim` recipe) adds spatial-softmax keypoints
+    (a summary token per camera in the prefix; their coordinates into the suffix) and a head that regresses
+    observation.environment_state, whose value the suffix also reads. It trains on that feature, so the
+    benchmark must declare it (spec.features.env_state_keys); inference never needs it."""
 
     kind: str = "none"
-    dim: int = 0  # width of observation.environment_state (the benchmark's spec.features.env_state_dim)
-    weight: float = 1.0  # added to the loss as weight * MSE of the normalised state
-    num_queries: int = 4
-    num_heads: int = 4  # env_state_token's attention over the image tokens (must divide llm.width)
-    hidden: int = 256
-    # env_state_token: fraction of training samples whose token carries the true E instead of the estimate,
-    # so the policy learns to rely on the token as it would on a sensor (inference always uses the estimate)
-    teacher_forcing: float = 0.0
-    # env_state_guide: std of the Gaussian noise added in training to what is fed (estimate or truth), in
-    # normalised units (z-score 0.3 is ~1 cm of the sim object offsets, the estimate's train-to-held-out gap)
+    env_state_dim: int = (
+        0  # width of observation.environment_state: the benchmark's spec.features.env_state_dim
+    )
+    weight: float = 1.0  # the loss adds weight * MSE of the normalised environment state
+    num_queries: int = 4  # learned queries of the head over the last LLM layer's prefix K/V
+    hidden: int = 256  # width of the head's readout MLP
+    # std of the Gaussian noise added in training to the environment state the suffix reads, in normalised
+    # units: the gap between the estimate on training frames and on unseen ones, which closed loop meets
     feed_noise: float = 0.0
-    # env_state_guide: what training feeds (+ the noise): the head's `estimate`, or the true E (`truth`), so the
-    # input is informative from the first step; inference always feeds the estimate
-    feed_source: str = "estimate"
+    keypoints: int = 16  # spatial-softmax keypoints per camera (acot/model/keypoints.py)
+    # width of the keypoint conv net: its two 3x3 layers run at half resolution, so their cost grows with its square
+    keypoint_channels: int = 16
+    keypoint_temperature: float = 2.0  # the softmax temperature at initialisation (learned after)
 
     def __post_init__(self) -> None:
-        _check_choice("aux.kind", self.kind, AUX_KINDS)
+        _check_choice("conditioning.kind", self.kind, CONDITIONINGS)
         _check_positive(
-            "AuxConfig", num_queries=self.num_queries, num_heads=self.num_heads, hidden=self.hidden
+            "ConditioningConfig",
+            num_queries=self.num_queries,
+            hidden=self.hidden,
+            keypoints=self.keypoints,
+            keypoint_channels=self.keypoint_channels,
         )
-        if self.kind != "none" and (not isinstance(self.dim, int) or self.dim < 1):
+        if self.kind != "none" and (not isinstance(self.env_state_dim, int) or self.env_state_dim < 1):
             raise ValueError(
-                f"aux.kind={self.kind!r} needs aux.dim, the width of observation.environment_state "
-                f"(got {self.dim!r}); set model.aux.dim to the benchmark's spec.features.env_state_dim."
+                f"conditioning.kind={self.kind!r} trains on observation.environment_state and needs its width "
+                f"(got env_state_dim={self.env_state_dim!r}): train on a benchmark that declares "
+                "spec.features.env_state_keys / env_state_dim (e.g. sim), or set model.conditioning.kind=none."
             )
         if not self.weight > 0:
             raise ValueError(
-                f"aux.weight must be > 0, got {self.weight!r}; use aux.kind=none to turn it off."
-            )
-        if not 0.0 <= self.teacher_forcing < 1.0:
-            raise ValueError(
-                f"aux.teacher_forcing must be in [0, 1), got {self.teacher_forcing!r}: it is the fraction of "
-                "training samples whose estimate token carries the true state (1 would never train on the estimate)."
-            )
-        if self.teacher_forcing > 0 and self.kind != "env_state_token":
-            raise ValueError(
-                f"aux.teacher_forcing={self.teacher_forcing} needs aux.kind=env_state_token (only that kind feeds "
-                f"an estimate token to force); got aux.kind={self.kind!r}."
+                f"conditioning.weight must be > 0, got {self.weight!r}; use conditioning.kind=none to turn it off."
             )
         if not (isinstance(self.feed_noise, (int, float)) and self.feed_noise >= 0):
-            raise ValueError(f"aux.feed_noise must be a number >= 0, got {self.feed_noise!r}.")
-        _check_choice("aux.feed_source", self.feed_source, FEED_SOURCES)
-        if self.feed_source != "estimate" and self.kind != "env_state_guide":
+            raise ValueError(f"conditioning.feed_noise must be a number >= 0, got {self.feed_noise!r}.")
+        if not self.keypoint_temperature > 0:
             raise ValueError(
-                f"aux.feed_source={self.feed_source!r} needs aux.kind=env_state_guide; got aux.kind={self.kind!r}."
+                f"conditioning.keypoint_temperature={self.keypoint_temperature}: the initial softmax "
+                "temperature must be > 0 (2.0 spans the standardised heatmaps' useful range)."
             )
-        if self.feed_noise > 0 and self.kind != "env_state_guide":
-            raise ValueError(
-                f"aux.feed_noise={self.feed_noise} needs aux.kind=env_state_guide (only that kind feeds its estimate "
-                f"to the action expert); got aux.kind={self.kind!r}."
-            )
+
+    @property
+    def extras(self) -> dict[str, int]:
+        """Batch extras it trains on: name (a statistics entry and a batch key) -> width."""
+        return {} if self.kind == "none" else {"env_state": self.env_state_dim}
+
+    @property
+    def draws(self) -> dict[str, int]:
+        """Sample-keyed standard-normal draws it needs in training (acot/train/data.flow_draws): name -> width."""
+        return {"feed_noise": self.env_state_dim} if self.kind != "none" and self.feed_noise > 0 else {}
 
 
 @dataclass(frozen=True)
@@ -345,8 +289,13 @@ class ModelConfig:
     iar: IARConfig = field(default_factory=IARConfig)
     agp: AGPConfig = field(default_factory=AGPConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
-    aux: AuxConfig = field(default_factory=AuxConfig)
+    conditioning: ConditioningConfig = field(default_factory=ConditioningConfig)
     freeze: FreezeConfig = field(default_factory=FreezeConfig)
+    # A LeRobot `pi05` safetensors checkpoint (a file, or a directory holding model.safetensors) that `acot
+    # train` loads before the first step (acot/model/weights.py init_from_pi05). Keys it lacks or has in
+    # another shape are errors unless `init_allow` names them: missing, shape_mismatch, unexpected.
+    init: str | None = None
+    init_allow: tuple[str, ...] = ()
 
     @property
     def uses_ear(self) -> bool:
@@ -358,12 +307,9 @@ class ModelConfig:
 
     @property
     def image_tokens(self) -> int:
-        """Tokens per camera: the stem's grid plus the keypoint tokens."""
-        vision = self.vision
-        keypoint_tokens = (
-            vision.keypoints if vision.keypoint_readout == "tokens" else min(vision.keypoints, 1)
-        )
-        return (self.image_size // vision.patch_size) ** 2 + keypoint_tokens
+        """Tokens per camera: the patch grid, plus the conditioning's keypoint token."""
+        keypoint_tokens = int(self.conditioning.kind == "object_state")
+        return (self.image_size // self.vision.patch_size) ** 2 + keypoint_tokens
 
     def __post_init__(self) -> None:
         _check_choice("variant", self.variant, VARIANTS)
@@ -400,11 +346,11 @@ class ModelConfig:
             )
         if self.uses_iar:
             self._validate_iar()
-        if self.aux.kind == "env_state_token" and self.llm.width % self.aux.num_heads:
-            raise ValueError(
-                f"aux.num_heads={self.aux.num_heads} must divide llm.width={self.llm.width} (the estimator "
-                "attends over the image tokens at the LLM width)."
-            )
+        unknown = [a for a in self.init_allow if a not in INIT_ALLOWANCES]
+        if unknown:
+            raise ValueError(f"init_allow={list(self.init_allow)}: {unknown} not in {INIT_ALLOWANCES}.")
+        if self.init_allow and self.init is None:
+            raise ValueError("init_allow relaxes the loading of model.init, which is not set.")
 
     def _validate_iar(self) -> None:
         iar, llm = self.iar, self.llm
@@ -450,7 +396,7 @@ def _apply_overrides(base: Any, overrides: Mapping[str, Any], path: str) -> Any:
                 )
             changes[key] = _apply_overrides(current, value, f"{path}{key}.")
         elif isinstance(current, tuple):
-            changes[key] = tuple(value)
+            changes[key] = (value,) if isinstance(value, str) else tuple(value)
         else:
             changes[key] = value
     return dataclasses.replace(base, **changes)

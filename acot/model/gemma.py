@@ -57,12 +57,7 @@ class AdaRMSNorm(nn.Module):
 
     def __init__(self, dim: int, cond_dim: int):
         super().__init__()
-        self.dense = nn.Linear(cond_dim, 3 * dim)
-
-    def reset_parameters(self) -> None:
-        # Zero modulation: unit scale, no shift, closed gates (adaLN-Zero); each block starts as identity.
-        nn.init.zeros_(self.dense.weight)
-        nn.init.zeros_(self.dense.bias)
+        self.dense = nn.Linear(cond_dim, 3 * dim)  # [scale, shift, gate]; initialised with the policy
 
     def forward(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:  # x [b, n, w], cond [b, c]
         scale, shift, gate = self.dense(cond).unsqueeze(1).chunk(3, dim=-1)  # each [b, 1, w]

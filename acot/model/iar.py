@@ -104,14 +104,14 @@ class LayerwiseExtractor(nn.Module):
 
 
 def _downsample(cfg: ModelConfig) -> tuple[nn.Module, int]:
-    return LearnedQueries(cfg.llm.depth, cfg.iar.num_queries, cfg.llm.head_dim), (
+    return LearnedQueries(cfg.llm.depth, cfg.iar.queries, cfg.llm.head_dim), (
         cfg.llm.head_dim // cfg.iar.kv_downsample_ratio
     )
 
 
 def _learnable_queries(cfg: ModelConfig) -> tuple[nn.Module, int]:
     return LearnedQueries(
-        cfg.llm.depth, cfg.iar.num_queries, cfg.llm.head_dim
+        cfg.llm.depth, cfg.iar.queries, cfg.llm.head_dim
     ), cfg.iar.num_heads * cfg.llm.head_dim
 
 

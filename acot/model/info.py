@@ -24,10 +24,7 @@ def model_info(cfg: ModelConfig) -> dict[str, Any]:
     total = sum(p.numel() for p in policy.parameters())
     assert total == sum(c["params"] for c in components.values()), "components() must cover every parameter"
     prefix_tokens = (
-        len(cfg.image_keys) * cfg.image_tokens
-        + cfg.max_token_len
-        + (cfg.state_mode == "continuous")
-        + (cfg.aux.kind == "env_state_token")
+        len(cfg.image_keys) * cfg.image_tokens + cfg.max_token_len + (cfg.state_mode == "continuous")
     )
     return {
         "variant": cfg.variant,

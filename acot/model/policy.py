@@ -8,15 +8,13 @@ Legend (paper -> code):
     IAR, implicit action reasoner     self.iar
     Z_im, implicit guidance           guides["implicit"] = iar(cache)          [b, L, w_act]
     AGP, action-guided prediction     self.guidance (NoGuidance / SingleGuidance / DualGuidance)
-    (ours) environment-state target   self.aux (None / EnvStateHead / PrefixEstimate) and, for
-                                      env_state_token, self.vlm.estimator: env_state [b, e] (aux.py);
-                                      for env_state_guide, self.feed: the estimate into the suffix streams
-    (ours) keypoint feed              self.keypoint_feed (vision.keypoint_feed): the keypoints' (y, x)
-                                      into the suffix streams, guides["keypoints"] [b, c * K * 2] (feed.py)
+    (ours) conditioning extension     self.conditioning (conditioning.py): its suffix inputs join the guides,
+                                      its loss over the batch extras the flow losses (`aux`)
     action chunk a, horizon H         actions [b, H, a], cfg.action_horizon
     flow time t (t=1 noise)           t [b]; x_t = t * noise + (1 - t) * x, u = noise - x
 
-The variant only decides which components exist (`self.ear`, `self.iar`, `self.guidance`). Efficiency:
+The variant only decides which components exist (`self.ear`, `self.iar`, `self.guidance`), the recipe's
+conditioning kind which `self.conditioning` is. Efficiency:
 the prefix runs through the LLM once per step (`decoder.prefill`); its cache feeds the IAR and ONE suffix
 pass in which the EAR and action streams attend to the cache and to themselves (never to each other).
 This equals the official three LLM passes (EAR pass, prefix pass, action pass) at a third of the LLM cost,
@@ -31,13 +29,12 @@ import torch
 from torch import Tensor, nn
 
 from acot.model.agp import build_guidance
-from acot.model.aux import aux_loss, build_aux, build_feed
+from acot.model.conditioning import Reading, build_conditioning
 from acot.model.config import ModelConfig
 from acot.model.ear import ExplicitActionReasoner
-from acot.model.feed import build_keypoint_feed
 from acot.model.flow import FlowHead, euler_sample, interpolate, sample_time
 from acot.model.freeze import apply_freeze
-from acot.model.gemma import AdaRMSNorm, KVCache, MultiExpertGemma
+from acot.model.gemma import KVCache, MultiExpertGemma
 from acot.model.iar import ImplicitActionReasoner
 from acot.model.masks import prefix_attention_mask, prefix_positions, suffix_attention_mask, suffix_positions
 from acot.model.observation import Observation
@@ -60,13 +57,14 @@ class ACoTPolicy(nn.Module):
         self.ear = ExplicitActionReasoner(cfg) if cfg.uses_ear else None
         self.iar = ImplicitActionReasoner(cfg) if cfg.uses_iar else None
         self.guidance = build_guidance(cfg)
-        self.aux = build_aux(cfg)
-        self.feed = build_feed(cfg)
-        _init_weights(self)
-        # built and initialised after the rest, whose initial weights (and so a seed's run) it leaves unchanged
-        self.keypoint_feed = build_keypoint_feed(cfg)
-        if self.keypoint_feed is not None:
-            _init_weights(self.keypoint_feed)
+        self.conditioning = build_conditioning(cfg)
+        late = self.conditioning.late_init()
+        _init_weights(self, skip=late)
+        for module in late:  # as if built after the rest: the construction draws, then the init
+            for m in module.modules():
+                if isinstance(m, nn.Linear):
+                    m.reset_parameters()
+            _init_weights(module)
         apply_freeze(self, cfg.freeze)
 
     def components(self) -> dict[str, list[nn.Module]]:
@@ -82,29 +80,21 @@ class ACoTPolicy(nn.Module):
         }
         if self.vlm.state_proj is not None:
             parts["projections"].append(self.vlm.state_proj)
-        if self.vlm.estimator is not None:
-            parts.setdefault("aux", []).append(self.vlm.estimator)
+        if list(self.conditioning.parameters()):
+            parts["conditioning"] = [self.conditioning]  # (its keypoint net counts with the vision tower)
         if self.ear is not None:
             parts["ear_expert"] = [experts["ear"]]
             parts["projections"].append(self.ear)
         if self.iar is not None:
             parts["glue"].append(self.iar)
-        if self.aux is not None:
-            parts.setdefault("aux", []).append(self.aux)
-        if self.feed is not None:
-            parts["aux"].append(self.feed)
-        if self.keypoint_feed is not None:
-            parts["glue"].append(self.keypoint_feed)
         return parts
 
     # -----------------------------------------------------------------------------------------------------
     # Shared pieces
     # -----------------------------------------------------------------------------------------------------
 
-    def encode_prefix(
-        self, obs: Observation, teacher: tuple[Tensor, Tensor] | None = None
-    ) -> tuple[Prefix, KVCache]:
-        prefix = self.vlm(obs, teacher)
+    def encode_prefix(self, obs: Observation) -> tuple[Prefix, KVCache]:
+        prefix = self.vlm(obs)
         mask = prefix.mask
         cache = self.decoder.prefill(
             "llm", prefix.tokens, prefix_attention_mask(mask), prefix_positions(mask)
@@ -129,24 +119,20 @@ class ACoTPolicy(nn.Module):
         return self.guidance(tokens, guides), cond
 
     def fed(self, name: str, stream: Stream, guides: dict[str, Tensor]) -> Stream:
-        """A suffix stream plus its feeds (acot/model/feed.py): the estimated environment state
-        (env_state_guide) and the keypoint coordinates (vision.keypoint_feed), where configured."""
-        if self.feed is not None:
-            stream = self.feed(name, *stream, guides["env_state"])
-        if self.keypoint_feed is not None:
-            stream = self.keypoint_feed(name, *stream, guides["keypoints"])
-        return stream
+        """A suffix stream plus what the conditioning extension feeds it (nothing for `none`)."""
+        return self.conditioning.feed(name, stream, guides)
 
-    def prefix_guides(self, prefix: Prefix, cache: KVCache) -> dict[str, Tensor]:
-        """The per-observation guides read from the prefix before any suffix pass: Z_im (IAR) and the
-        keypoints of the keypoint feed; the estimate's feed is added by the callers (training vs inference)."""
+    def read_prefix(
+        self, prefix: Prefix, cache: KVCache, extras: dict[str, Tensor] | None
+    ) -> tuple[dict[str, Tensor], Reading]:
+        """The per-observation guides read from the prefix before any suffix pass (once per observation,
+        before repeating per noise draw): Z_im (IAR) and the conditioning's suffix inputs."""
         guides: dict[str, Tensor] = {}
         if self.iar is not None:
-            guides["implicit"] = self.iar(cache, prefix.mask)  # once per observation, before repeating
-        if self.keypoint_feed is not None:
-            assert prefix.keypoints is not None, "vision.keypoint_feed requires vision.keypoints (config)"
-            guides["keypoints"] = prefix.keypoints
-        return guides
+            guides["implicit"] = self.iar(cache, prefix.mask)
+        reading = self.conditioning.read(prefix.keypoints, cache, prefix.mask, extras)
+        guides.update(reading.inputs)
+        return guides, reading
 
     # -----------------------------------------------------------------------------------------------------
     # Training
@@ -164,25 +150,15 @@ class ACoTPolicy(nn.Module):
         noise: Tensor | None = None,  # [b * noise_draws, H, a]; drawn when None
         coarse_noise: Tensor | None = None,  # [b * noise_draws, H_ref, a]
         time: Tensor | None = None,  # [b * noise_draws]; Beta(1.5, 1) when None, shared by both flows
-        env_state: Tensor | None = None,  # [b, e] normalised; required with an auxiliary head
-        env_state_forced: Tensor | None = None,  # [b] bool: the estimate token carries env_state (teacher)
-        feed_noise: Tensor | None = None,  # [b, e] N(0, 1) of env_state_guide's fed state; drawn when None
+        extras: dict[str, Tensor] | None = None,  # batch extras of the conditioning ([b, f] each)
     ) -> dict[str, Tensor | None]:
         """Flow-matching loss. Keys: `loss` (scalar), `action_flow`, `ear_flow` (None without EAR), `aux`
-        (None without an auxiliary head) and `*_per_sample` [b] (averaged over noise draws and valid steps)."""
+        (the conditioning's own loss, None without) and `*_per_sample` [b] (averaged over noise draws and
+        valid steps)."""
         cfg = self.cfg
-        self._check_targets(
-            obs, actions, coarse_actions, noise_draws, env_state, env_state_forced, feed_noise
-        )
-        teacher = None if env_state_forced is None else (env_state, env_state_forced.bool())
-        prefix, cache = self.encode_prefix(obs, teacher)
-        guides = self.prefix_guides(prefix, cache)
-        aux = (None, None)
-        if self.aux is not None:
-            estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
-            aux = aux_loss(estimate, env_state)
-            if self.feed is not None:
-                guides["env_state"] = self.feed.prepare(estimate, env_state, feed_noise)
+        self._check_targets(obs, actions, coarse_actions, noise_draws, extras)
+        prefix, cache = self.encode_prefix(obs)
+        guides, reading = self.read_prefix(prefix, cache, extras)
 
         prefix_mask = prefix.mask
         if noise_draws > 1:  # k flow samples per observation share its prefix pass (rows observation-major)
@@ -217,8 +193,8 @@ class ACoTPolicy(nn.Module):
             "action_flow_per_sample": _per_observation(action_sum, action_count, noise_draws),
             "ear_flow": None,
             "ear_flow_per_sample": None,
-            "aux": aux[0],
-            "aux_per_sample": aux[1],
+            "aux": reading.loss,
+            "aux_per_sample": reading.loss_per_sample,
         }
         loss = out["action_flow"]
         if self.ear is not None:
@@ -228,8 +204,8 @@ class ACoTPolicy(nn.Module):
             out["ear_flow"] = ear_sum.sum() / ear_count.sum().clamp(min=1)
             out["ear_flow_per_sample"] = _per_observation(ear_sum, ear_count, noise_draws)
             loss = loss + out["ear_flow"]
-        if aux[0] is not None:
-            loss = loss + cfg.aux.weight * aux[0]
+        if reading.loss is not None:
+            loss = loss + self.conditioning.weight * reading.loss
         out["loss"] = loss
         return out
 
@@ -239,20 +215,9 @@ class ACoTPolicy(nn.Module):
         actions: Tensor,
         coarse_actions: Tensor | None,
         noise_draws: int,
-        env_state: Tensor | None,
-        env_state_forced: Tensor | None = None,
-        feed_noise: Tensor | None = None,
+        extras: dict[str, Tensor] | None,
     ) -> None:
         cfg, b = self.cfg, obs.batch_size
-        if feed_noise is not None and self.feed is None:
-            raise ValueError(
-                f"feed_noise is the noise of env_state_guide's fed state: it needs "
-                f"model.aux.kind=env_state_guide (got {cfg.aux.kind!r})."
-            )
-        if feed_noise is not None and feed_noise.shape != (b, cfg.aux.dim):
-            raise ValueError(
-                f"feed_noise must be [b, aux.dim] = {[b, cfg.aux.dim]}, got {list(feed_noise.shape)}."
-            )
         if actions.shape != (b, cfg.action_horizon, cfg.action_dim):
             raise ValueError(
                 f"actions must be [b, H, a] = {[b, cfg.action_horizon, cfg.action_dim]}, got {list(actions.shape)}."
@@ -264,17 +229,22 @@ class ACoTPolicy(nn.Module):
                 raise ValueError(f"variant {cfg.variant!r} needs coarse_actions {list(want)}, got {got}.")
         if noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {noise_draws}.")
-        if self.aux is not None and (env_state is None or env_state.shape != (b, cfg.aux.dim)):
-            got = None if env_state is None else list(env_state.shape)
+        c, extras = cfg.conditioning, extras or {}
+        unused = sorted(set(extras) - set(c.extras) - set(c.draws))
+        if unused:
             raise ValueError(
-                f"model.aux.kind={cfg.aux.kind!r} needs env_state [b, aux.dim] = {[b, cfg.aux.dim]}, got {got}; "
-                "train on a dataset with observation.environment_state or set model.aux.kind=none."
+                f"batch extras {unused} are not read by model.conditioning.kind={c.kind!r} "
+                f"(it takes {sorted({**c.extras, **c.draws})})."
             )
-        if env_state_forced is not None and (self.vlm.estimator is None or env_state_forced.shape != (b,)):
-            raise ValueError(
-                f"env_state_forced [b] = {[b]} (got {list(env_state_forced.shape)}) is teacher forcing of the "
-                f"estimate token: it needs model.aux.kind=env_state_token (got {cfg.aux.kind!r})."
-            )
+        optional = {name: width for name, width in c.draws.items() if name in extras}  # drawn when absent
+        for name, width in {**c.extras, **optional}.items():
+            if name not in extras or extras[name].shape != (b, width):
+                got = list(extras[name].shape) if name in extras else None
+                raise ValueError(
+                    f"model.conditioning.kind={c.kind!r} needs the batch extra {name!r} [b, {width}] = "
+                    f"{[b, width]}, got {got}; train on a dataset with observation.environment_state, or set "
+                    "model.conditioning.kind=none."
+                )
 
     # -----------------------------------------------------------------------------------------------------
     # Inference
@@ -290,18 +260,13 @@ class ACoTPolicy(nn.Module):
         coarse_noise: Tensor | None = None,  # [b, H_ref, a]
     ) -> dict[str, Tensor]:
         """One prefix pass; the IAR once; EAR Euler steps, then action Euler steps, all on the same cache.
-        -> `actions` [b, H, a], with the EAR `coarse_actions` [b, H_ref, a], and with an auxiliary head
-        (model.aux) its estimate of the environment state `env_state` [b, e] (all in normalised space)."""
+        -> `actions` [b, H, a], with the EAR `coarse_actions` [b, H_ref, a], and the conditioning's outputs
+        (object_state: its estimate of the environment state `env_state` [b, e]), all in normalised space."""
         cfg, b = self.cfg, obs.batch_size
         device = obs.tokenized_prompt.device
         prefix, cache = self.encode_prefix(obs)
-        guides = self.prefix_guides(prefix, cache)
-        out: dict[str, Tensor] = {}
-        if self.aux is not None:
-            # returned for every aux kind (one small readout): closed-loop diagnostics compare it with the sim
-            out["env_state"] = estimate = self.aux(prefix.estimate, cache, prefix.mask)  # [b, e]
-            if self.feed is not None:
-                guides["env_state"] = self.feed.prepare(estimate)
+        guides, reading = self.read_prefix(prefix, cache, None)
+        out: dict[str, Tensor] = dict(reading.outputs)
         if self.ear is not None:
             head, stream = self.ear.head, self.ear.stream
             if coarse_noise is None:
@@ -344,13 +309,16 @@ def _per_observation(err_sum: Tensor, count: Tensor, draws: int) -> Tensor:
     return err_sum.view(-1, draws).sum(dim=1) / count.view(-1, draws).sum(dim=1).clamp(min=1)
 
 
-def _init_weights(root: nn.Module) -> None:
-    # N(0, 0.02) everywhere (the official init of new glue modules; pretrained weights overwrite the
-    # rest in weights.init_from_pi05), then adaRMS modulation zeroed so experts start as identity.
+def _init_weights(root: nn.Module, skip: list[nn.Module] = ()) -> None:
+    # N(0, 0.02) weights and zero biases everywhere: the official init of new glue modules (IAR, AGP); with
+    # model.init, pi0.5's weights overwrite the rest (weights.init_from_pi05). Trained from scratch, the rest
+    # is drawn the same way, adaRMS modulation included (so its blocks do not start as the identity, unlike
+    # adaLN-Zero): the embedded recipe's runs were trained so (docs/model.md).
+    skipped = {id(m) for s in skip for m in s.modules()}
     for module in root.modules():
+        if id(module) in skipped:
+            continue
         if isinstance(module, (nn.Linear, nn.Conv2d, nn.Embedding)):
             nn.init.normal_(module.weight, std=0.02)
             if getattr(module, "bias", None) is not None:
                 nn.init.zeros_(module.bias)
-        elif isinstance(module, AdaRMSNorm):
-            module.reset_parameters()

@@ -26,12 +26,13 @@ def small() -> ModelConfig:
     """~4M parameters, two 64x64 cameras, trained from scratch by the embedded pipeline on 2 CPU cores.
 
     Sized by what the 15-minute CPU budget buys, because on `sim` closed-loop success follows the number of
-    samples seen more than the model's size: Lift-only, the earlier 8M shape (LLM width 256, experts 192,
-    48 byte tokens) lifted 28/30 after 2400 steps in 20 min; this shape, at ~140 samples/s on 2 workers
-    (2x), 24/30 after the same 2400 steps in 10.6 min. Depth 3 keeps one IAR projector group of 3 layers as
-    in the official model; 16 px patches (16 tokens per camera) and word tokens (12 for the longest `sim`
-    instruction, 43 as bytes) keep the prefix short. The 28M shape before that (width 384, depth 6, 8 px
-    patches) ran ~5x slower per sample than the 8M one and reached 0% in the budget.
+    samples seen more than the model's size: Lift-only, this shape trains on samples much faster than the
+    earlier 8M shape (LLM width 256, experts 192, 48 byte tokens) and came close to that shape's success
+    after the same number of steps in much less wall time (docs/experiments/sim-log.md, docs/performance.md).
+    Depth 3 keeps one IAR projector group of 3 layers as in the official model; 16 px patches (16 tokens per
+    camera) and word tokens (12 for the longest `sim` instruction, 43 as bytes) keep the prefix short. The
+    28M shape before that (width 384, depth 6, 8 px patches) ran several times slower per sample than the 8M
+    one and never succeeded within the budget (same docs).
     """
     llm = GemmaConfig(width=128, depth=3, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=32)
     expert = GemmaConfig(width=128, depth=3, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=32)

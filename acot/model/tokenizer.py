@@ -5,8 +5,10 @@ and two no-download ones for models trained from scratch: UTF-8 bytes (tiny) and
 every prompt token is a row through the whole LLM: "pick up the soda can and put it in its bin" is 43 byte
 tokens but 12 word tokens).
 
-Prompt format (openpi): without state `<bos> task "\\n"`; with discrete state (pi0.5) the normalised state
-is cut into 256 bins over [-1, 1] and written into the text: `<bos> "Task: {task}, State: 12 200 ...;\\nAction: "`.
+Prompt format (openpi): without state `<bos> encode(task) encode("\\n")`, the newline encoded on its own as
+openpi's PaligemmaTokenizer does (SentencePiece may merge a trailing newline into the last piece otherwise);
+with discrete state (pi0.5) the normalised state is cut into 256 bins over [-1, 1] and written into the text:
+`<bos> encode("Task: {task}, State: 12 200 ...;\\nAction: ")`.
 """
 
 from __future__ import annotations
@@ -129,11 +131,12 @@ def discretize_state(state: np.ndarray) -> np.ndarray:
     return np.clip(np.digitize(state, edges) - 1, 0, STATE_BINS - 1)
 
 
-def format_prompt(task: str, state_bins: Sequence[int] | None) -> str:
+def format_prompt(task: str, state_bins: Sequence[int] | None) -> tuple[str, ...]:
+    """The prompt's text segments, each encoded on its own (after <bos>)."""
     cleaned = task.strip().replace("_", " ").replace("\n", " ")
     if state_bins is None:
-        return cleaned + "\n"
-    return f"Task: {cleaned}, State: {' '.join(str(int(v)) for v in state_bins)};\nAction: "
+        return cleaned, "\n"
+    return (f"Task: {cleaned}, State: {' '.join(str(int(v)) for v in state_bins)};\nAction: ",)
 
 
 def tokenize_prompts(
@@ -152,7 +155,8 @@ def tokenize_prompts(
     tokens = np.zeros((len(tasks), max_len), dtype=np.int64)
     mask = np.zeros((len(tasks), max_len), dtype=bool)
     for i, task in enumerate(tasks):
-        ids = [tokenizer.bos_id, *tokenizer.encode(format_prompt(task, None if bins is None else bins[i]))]
+        segments = format_prompt(task, None if bins is None else bins[i])
+        ids = [tokenizer.bos_id, *(t for segment in segments for t in tokenizer.encode(segment))]
         if len(ids) > max_len:
             warnings.warn(
                 f"prompt of {len(ids)} tokens truncated to max_token_len={max_len}: {task[:60]!r} (raise "

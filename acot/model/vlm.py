@@ -1,5 +1,4 @@
-"""Prefix embedding of the PaliGemma-style VLM: camera images + prompt (+ an optional state token, + an
-optional estimated-environment-state token: model.aux=env_state_token, acot/model/aux.py).
+"""Prefix embedding of the PaliGemma-style VLM: camera images + prompt (+ an optional state token).
 
 The LLM layers themselves live in the shared decoder (gemma.MultiExpertGemma, stream "llm"): one
 `decoder.prefill` over these tokens yields the per-layer K/V cache that the EAR, the action expert and the
@@ -14,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from acot.model.aux import build_estimator
+from acot.model.conditioning import build_keypoints
 from acot.model.config import ModelConfig
 from acot.model.observation import Observation
 from acot.model.siglip import SigLIP
@@ -22,10 +21,9 @@ from acot.model.siglip import SigLIP
 
 @dataclass(frozen=True)
 class Prefix:
-    tokens: Tensor  # [b, T, w_llm], T = cameras * patches + max_token_len (+ 1 state token) (+ 1 estimate)
+    tokens: Tensor  # [b, T, w_llm], T = cameras * image_tokens + max_token_len (+ 1 state token)
     mask: Tensor  # [b, T] bool, False for absent cameras and prompt padding
-    estimate: Tensor | None = None  # [b, e] the estimated normalised environment state (env_state_token)
-    # [b, c * K * 2] every camera's keypoint (y, x) in [-1, 1], zeros for absent cameras (vision.keypoints)
+    # [b, c * K * 2] every camera's keypoint (y, x) in [-1, 1], zeros for absent cameras (conditioning)
     keypoints: Tensor | None = None
 
 
@@ -34,17 +32,15 @@ class VLM(nn.Module):
         super().__init__()
         self.image_keys = cfg.image_keys
         width = cfg.llm.width
-        self.vision = SigLIP(cfg.vision, cfg.image_size)
+        self.vision = SigLIP(cfg.vision, cfg.image_size, build_keypoints(cfg))
         self.projector = nn.Linear(cfg.vision.width, width)
         self.embedder = nn.Embedding(cfg.tokenizer.vocab_size, width)
         self.embed_scale = math.sqrt(width)  # Gemma scales token embeddings by sqrt(width); images are not
         # pi0-style continuous state: one prefix token, so the experts and the IAR all see it through the
         # cache. (The discrete-state mode writes the state into the prompt instead; see tokenizer.py.)
         self.state_proj = nn.Linear(cfg.state_dim, width) if cfg.state_mode == "continuous" else None
-        self.estimator = build_estimator(cfg)
 
-    def forward(self, obs: Observation, teacher: tuple[Tensor, Tensor] | None = None) -> Prefix:
-        """``teacher``: (true E, forced mask) for env_state_token's teacher forcing (training only)."""
+    def forward(self, obs: Observation) -> Prefix:
         b = obs.batch_size
         images = torch.stack([obs.images[k] for k in self.image_keys], dim=1)  # [b, c, 3, S, S]
         features, coords = self.vision.encode(images.flatten(0, 1))  # [b * c, p, w_vis], [b * c, K, 2]
@@ -69,9 +65,4 @@ class VLM(nn.Module):
                 masks.append(torch.ones(b, 1, dtype=torch.bool, device=obs.state.device))
             else:
                 masks.append(obs.state_mask[:, None])
-        estimate = None
-        if self.estimator is not None:
-            estimate, token = self.estimator(image_tokens, image_mask, teacher)
-            tokens.append(token)
-            masks.append(torch.ones(b, 1, dtype=torch.bool, device=token.device))
-        return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1), estimate, keypoints)
+        return Prefix(torch.cat(tokens, dim=1), torch.cat(masks, dim=1), keypoints)

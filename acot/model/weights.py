@@ -11,8 +11,9 @@ pi0.5 mapping (LeRobot `PI05Policy` safetensors layout, an optional leading `mod
     paligemma_with_expert.gemma_expert.model.{layers,norm}             -> decoder.experts.{action,ear}.*
     action_{in,out}_proj, time_mlp_{in,out}                            -> action_head.* and ear.head.*
 The pi0.5 action expert thus initialises both our experts, and its projections / time MLP also the EAR's
-coarse counterparts. New glue (IAR, AGP, auxiliary head, continuous-state projection, keypoint tokens) keeps its
-N(0, 0.02) init.
+coarse counterparts. New glue (IAR, AGP, the conditioning extension and its keypoint net, the continuous-state
+projection) keeps its N(0, 0.02) init. `acot train` calls `init_from_pi05` when the model config names a
+checkpoint (`model.init`, acot/train/loop.py) and records the mapping report with the run.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from collections.abc import Collection
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +38,8 @@ from acot.model.config import ModelConfig, model_config_from_dict, model_config_
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 NORM_STATS_FILE = "norm_stats.json"
-FORMAT_VERSION = 1
+# 2: the conditioning extension (model.conditioning) replaced model.aux and the vision keypoint options
+FORMAT_VERSION = 2
 
 # ---------------------------------------------------------------------------------------------------------
 # Our policy directories
@@ -95,19 +98,10 @@ def load_policy_config(directory: str | Path) -> ModelConfig:
     meta = json.loads((directory / CONFIG_FILE).read_text())
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(
-            f"{directory / CONFIG_FILE}: unsupported format_version {meta.get('format_version')!r}."
+            f"{directory / CONFIG_FILE}: unsupported format_version {meta.get('format_version')!r} (this acot "
+            f"writes {FORMAT_VERSION}); load it with the acot version that trained it, or retrain."
         )
-    return model_config_from_dict(_upgrade(meta["model"]))
-
-
-def _upgrade(model: dict[str, Any]) -> dict[str, Any]:
-    """Fields added to ModelConfig after a policy was saved, set to what that policy was trained with."""
-    vision = model.get("vision")
-    if isinstance(vision, dict) and "keypoint_heat" not in vision:
-        # written before vision.keypoint_heat existed: its keypoints were trained on raw heatmaps (the default
-        # today too; explicit, so that a change of default cannot change what an old policy computes)
-        model = {**model, "vision": {**vision, "keypoint_heat": "raw"}}
-    return model
+    return model_config_from_dict(meta["model"])
 
 
 def load_policy(
@@ -157,16 +151,7 @@ PI05_ALIASES = {"action_time_mlp_in.": "time_mlp_in.", "action_time_mlp_out.": "
 _PALIGEMMA_LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
 PI05_IGNORED = (_PALIGEMMA_LM_HEAD, "paligemma_with_expert.gemma_expert.lm_head.weight")
 # our modules that pi0.5 does not have
-NEW_PREFIXES = (
-    "iar.",
-    "guidance.",
-    "aux.",
-    "feed.",
-    "keypoint_feed.",
-    "vlm.state_proj.",
-    "vlm.estimator.",
-    "vlm.vision.keypoints.",
-)
+NEW_PREFIXES = ("iar.", "guidance.", "conditioning.", "vlm.state_proj.", "vlm.vision.keypoints.")
 
 
 @dataclass
@@ -179,6 +164,11 @@ class Pi05LoadReport:
     )  # ours, ckpt, our
     new: list[str] = field(default_factory=list)  # glue kept at N(0, 0.02)
     ignored: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Counts and names, JSON-ready (what `acot train` records in metrics.json and MLflow)."""
+        lists = asdict(self)
+        return {"counts": {k: len(v) for k, v in lists.items()}, **lists}
 
     def summary(self, limit: int = 8) -> str:
         def head(items: list) -> str:
@@ -210,14 +200,13 @@ def _destinations(key: str, ours: dict[str, torch.Tensor]) -> list[str] | None:
 
 
 @torch.no_grad()
-def init_from_pi05(
-    model: nn.Module, path: str | Path, allow_missing: bool = False, allow_mismatched: bool = False
-) -> Pi05LoadReport:
+def init_from_pi05(model: nn.Module, path: str | Path, allow: Collection[str] = ()) -> Pi05LoadReport:
     """Copy a pi0.5 checkpoint (`model.safetensors` file or a directory holding one) into `model`.
 
-    Strict by default: missing or unexpected keys raise unless `allow_missing`, shape mismatches (e.g. a
-    different action_dim or image size) unless `allow_mismatched`; nothing is written when it raises.
-    Skipped parameters keep their current initialisation.
+    Strict by default: our parameters the checkpoint lacks raise unless `allow` has "missing", checkpoint keys
+    with no destination unless "unexpected", shape mismatches (e.g. a different action_dim or image size)
+    unless "shape_mismatch" (ModelConfig.init_allow); nothing is written when it raises. The file is
+    memory-mapped and read tensor by tensor. Skipped parameters keep their current initialisation.
     """
     path = Path(path)
     if path.is_dir():
@@ -254,15 +243,17 @@ def init_from_pi05(
                 report.loaded.extend(good)
         covered = set(report.loaded) | {m[0] for m in report.mismatched}
         report.missing = [n for n in ours if n not in covered and not n.startswith(NEW_PREFIXES)]
-        if (report.missing or report.unexpected) and not allow_missing:
+        faults = {
+            "missing": report.missing,
+            "unexpected": report.unexpected,
+            "shape_mismatch": report.mismatched,
+        }
+        refused = [name for name, items in faults.items() if items and name not in allow]
+        if refused:
             raise ValueError(
-                f"pi0.5 checkpoint {path} does not match the model:\n{report.summary()}\n"
-                "Pass allow_missing=True to load what matches."
-            )
-        if report.mismatched and not allow_mismatched:
-            raise ValueError(
-                f"pi0.5 checkpoint {path} has shape mismatches:\n{report.summary()}\n"
-                "Match action_dim / image_size / widths to pi0.5, or pass allow_mismatched=True."
+                f"pi0.5 checkpoint {path} does not match the model ({', '.join(refused)}):\n{report.summary()}\n"
+                "Match the preset to pi0.5 (widths, depth, image_size, action_dim), or allow it explicitly: "
+                f"model.init_allow=[{','.join(refused)}] loads what matches."
             )
         for raw, dsts in plan:
             tensor = f.get_tensor(raw)

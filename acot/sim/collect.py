@@ -22,11 +22,6 @@ first grasp `miss_distance` metres off the object in a random lateral direction 
 over after it closed on nothing (acot.sim.experts.MissedGrasp); the expert's actions are recorded
 throughout, so those demos show a policy what to do after a miss. Each such demo stores its
 `miss_offset`.
-
-Misjudged placements (`misplace_fraction`, tasks that set an object on another: Stack): in that fraction of
-the remaining episodes a decoy carries the object to a spot `misplace_distance` metres off the target and
-sets it down there; the expert takes over before it lets go and moves it onto the target
-(acot.sim.experts.MissedPlace). Each such demo stores its `misplace_offset`.
 """
 
 from __future__ import annotations
@@ -46,7 +41,7 @@ from tqdm import tqdm
 
 from acot.data.raw_hdf5 import DemoWriter
 from acot.sim.env import SimEnv, env_args
-from acot.sim.experts import EXPERTS, MissedGrasp, MissedPlace, grasp_yaw_strategy, make_expert
+from acot.sim.experts import MissedGrasp, grasp_yaw_strategy, make_expert
 from acot.sim.render import RenderProfile
 from acot.sim.tasks import get_task
 
@@ -67,9 +62,6 @@ class CollectConfig:
         miss_fraction: fraction of the episodes whose first grasp is made off the object on purpose, so
             the demo shows the recovery (0: none).
         miss_distance: (min, max) lateral distance in metres of those missed grasps from the object.
-        misplace_fraction: fraction of the other episodes of tasks that place an object on another (Stack)
-            whose placement is first made off the target on purpose, so the demo shows the correction.
-        misplace_distance: (min, max) lateral distance in metres of those placements from the target.
         workers: Ray actors (one env and one CPU each).
         render: camera size and renderer settings, as evaluation will use them.
     """
@@ -81,8 +73,6 @@ class CollectConfig:
     grasp_yaw: str = "keep"
     miss_fraction: float = 0.0
     miss_distance: tuple[float, float] = (0.025, 0.045)
-    misplace_fraction: float = 0.0
-    misplace_distance: tuple[float, float] = (0.025, 0.045)
     workers: int = 2
     render: RenderProfile = field(default_factory=RenderProfile)
 
@@ -107,17 +97,15 @@ class CollectConfig:
         if self.seed < 0:
             raise ValueError(f"CollectConfig.seed={self.seed}: must be >= 0")
         grasp_yaw_strategy(self.grasp_yaw)  # raises on an unknown name, listing the known ones
-        for name in ("miss", "misplace"):
-            fraction, distance = getattr(self, f"{name}_fraction"), getattr(self, f"{name}_distance")
-            if not 0.0 <= fraction <= 1.0:
-                raise ValueError(f"CollectConfig.{name}_fraction={fraction}: use a fraction in [0, 1]")
-            distance = tuple(float(d) for d in distance)
-            object.__setattr__(self, f"{name}_distance", distance)
-            if len(distance) != 2 or not 0.0 < distance[0] <= distance[1] <= 0.2:
-                raise ValueError(
-                    f"CollectConfig.{name}_distance={list(distance)}: give [min, max] metres with "
-                    "0 < min <= max <= 0.2, e.g. [0.025, 0.045] (a 4 cm cube is missed from ~2.5 cm)"
-                )
+        if not 0.0 <= self.miss_fraction <= 1.0:
+            raise ValueError(f"CollectConfig.miss_fraction={self.miss_fraction}: use a fraction in [0, 1]")
+        object.__setattr__(self, "miss_distance", tuple(float(d) for d in self.miss_distance))
+        distance = self.miss_distance
+        if len(distance) != 2 or not 0.0 < distance[0] <= distance[1] <= 0.2:
+            raise ValueError(
+                f"CollectConfig.miss_distance={list(self.miss_distance)}: give [min, max] metres with "
+                "0 < min <= max <= 0.2, e.g. [0.025, 0.045] (a 4 cm cube is missed from ~2.5 cm)"
+            )
         if isinstance(self.render, Mapping):
             object.__setattr__(self, "render", RenderProfile(**self.render))
 
@@ -135,7 +123,6 @@ class EpisodeJob:
     noise_scale: float
     grasp_yaw: str = "keep"
     miss_offset: tuple[float, float, float] | None = None  # [3] metres: the decoy's error (MissedGrasp)
-    misplace_offset: tuple[float, float, float] | None = None  # [3] metres: the decoy's error (MissedPlace)
 
 
 @dataclass
@@ -157,49 +144,39 @@ def episode_jobs(cfg: CollectConfig) -> list[EpisodeJob]:
             # crc32: a stable task id (Python's hash() is salted per process).
             episode_key = [cfg.seed, zlib.crc32(task.encode()), episode]
             seed, noise_seed = np.random.SeedSequence(episode_key).generate_state(2)
-            miss = _decoy_offset(episode_key, 1, cfg.miss_fraction, cfg.miss_distance)
-            misplace = None
-            if miss is None and EXPERTS[task].place_key is not None:
-                misplace = _decoy_offset(episode_key, 2, cfg.misplace_fraction, cfg.misplace_distance)
+            miss = _miss_offset(cfg, episode_key)
             jobs.append(
-                EpisodeJob(
-                    task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw, miss, misplace
-                )
+                EpisodeJob(task, episode, int(seed), int(noise_seed), cfg.noise_scale, cfg.grasp_yaw, miss)
             )
     return jobs
 
 
-def _decoy_offset(
-    episode_key: list[int], stream: int, fraction: float, distance: tuple[float, float]
-) -> tuple[float, float, float] | None:
-    # Each kind of decoy draws from its own stream (the trailing number), so the reset and noise seeds, and
-    # the other kind's draws, stay what they were without it.
-    rng = np.random.default_rng([*episode_key, stream])
-    if rng.random() >= fraction:
+def _miss_offset(cfg: CollectConfig, episode_key: list[int]) -> tuple[float, float, float] | None:
+    # Its own stream (the trailing 1), so the reset and noise seeds stay what they were without misses.
+    rng = np.random.default_rng([*episode_key, 1])
+    if rng.random() >= cfg.miss_fraction:
         return None
-    angle, radius = rng.uniform(0.0, 2 * np.pi), rng.uniform(*distance)
-    return (float(radius * np.cos(angle)), float(radius * np.sin(angle)), 0.0)
+    angle, distance = rng.uniform(0.0, 2 * np.pi), rng.uniform(*cfg.miss_distance)
+    return (float(distance * np.cos(angle)), float(distance * np.sin(angle)), 0.0)
 
 
 def run_episode(env: SimEnv, job: EpisodeJob) -> EpisodeResult:
     """Runs the task's expert for one episode; records the clean actions, executes noisy ones."""
     expert = make_expert(job.task, job.grasp_yaw)
-    demo: MissedGrasp | MissedPlace | None = None  # a decoy first, then the expert
+    miss = None
     if job.miss_offset is not None:
-        demo = MissedGrasp(expert, make_expert(job.task, job.grasp_yaw), job.miss_offset)
-    elif job.misplace_offset is not None:
-        demo = MissedPlace(expert, make_expert(job.task, job.grasp_yaw), job.misplace_offset)
+        miss = MissedGrasp(expert, make_expert(job.task, job.grasp_yaw), job.miss_offset)
     rng = np.random.default_rng(job.noise_seed)
     obs = env.reset(job.seed)
-    (demo or expert).reset(env)
+    (miss or expert).reset(env)
     frames: dict[str, list[np.ndarray]] = collections.defaultdict(list)
     actions, rewards, dones = [], [], []
     done, info = False, {"success": False, "step": 0}
     while not done:
-        if demo is None:
+        if miss is None:
             action = executed = expert.act(env)
         else:
-            action, executed = demo.act(env)
+            action, executed = miss.act(env)
         noise = np.zeros_like(action)
         noise[:6] = job.noise_scale * rng.standard_normal(6)
         for key, value in obs.items():
@@ -290,15 +267,7 @@ def _run_jobs(jobs: list[EpisodeJob], workers: list, writers: dict[str, DemoWrit
     import ray
 
     stats = {
-        task: {
-            "episodes": 0,
-            "successes": 0,
-            "lengths": [],
-            "missed": 0,
-            "missed_kept": 0,
-            "misplaced": 0,
-            "misplaced_kept": 0,
-        }
+        task: {"episodes": 0, "successes": 0, "lengths": [], "missed": 0, "missed_kept": 0}
         for task in writers
     }
     # Results wait here until every earlier episode of their task is in, so demo order is episode order.
@@ -329,7 +298,6 @@ def _record(result: EpisodeResult, writer: DemoWriter, stats: dict[str, Any]) ->
     stats["episodes"] += 1
     stats["lengths"].append(result.steps)
     stats["missed"] += job.miss_offset is not None
-    stats["misplaced"] += job.misplace_offset is not None
     if not result.success:
         return
     stats["successes"] += 1
@@ -337,9 +305,6 @@ def _record(result: EpisodeResult, writer: DemoWriter, stats: dict[str, Any]) ->
     if job.miss_offset is not None:
         stats["missed_kept"] += 1
         attrs["miss_offset"] = np.asarray(job.miss_offset)
-    if job.misplace_offset is not None:
-        stats["misplaced_kept"] += 1
-        attrs["misplace_offset"] = np.asarray(job.misplace_offset)
     writer.add(result.obs, result.actions, result.rewards, result.dones, attrs=attrs)
 
 
@@ -358,8 +323,6 @@ def _report(cfg: CollectConfig, stats: dict, files: dict[str, Path], seconds: fl
             # episodes whose first grasp was missed on purpose, and those of them kept (they succeeded)
             "missed_grasp_episodes": s["missed"],
             "missed_grasp_demos": s["missed_kept"],
-            "misplaced_episodes": s["misplaced"],
-            "misplaced_demos": s["misplaced_kept"],
         }
     steps = sum(sum(s["lengths"]) for s in stats.values())
     return {

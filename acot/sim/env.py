@@ -179,7 +179,7 @@ def robosuite_kwargs(task: TaskSpec, render: RenderProfile, cameras: tuple[str, 
         # SimEnv ends episodes itself (success or max_steps).
         "ignore_done": True,
         "horizon": task.max_steps,
-        # A hard reset rebuilds the whole MuJoCo model: ~1.5 s against ~0.05 s.
+        # A hard reset rebuilds the whole MuJoCo model, far slower than a soft one (docs/performance.md).
         "hard_reset": False,
         **task.env_kwargs,
     }
@@ -203,7 +203,8 @@ def env_args(
 
 class _DropAbsentParts(logging.Filter):
     """robosuite's BASIC composite controller names a base and legs; for a Panda, which has neither, every env
-    built warns twice that it skips them (~270 of a suite rollout's log lines). Only those two are dropped."""
+    built warns twice that it skips them (a large share of a suite rollout's log lines; docs/performance.md).
+    Only those two are dropped."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         return "but the robot does not have this component" not in record.getMessage()

@@ -11,18 +11,11 @@ A grasp that slips, or a plan that runs out without success, makes the expert pl
 from the scene as it is. `MissedGrasp` shows that recovery on purpose: a decoy executes the
 first pick a few centimetres off the object, closes on nothing, and the expert's recorded
 actions say what to do from there (open, go back above the object, pick again).
-`MissedPlace` does the same for a placement (Stack): a decoy sets the red cube down a few centimetres
-beside the green one, and the expert, taking over before it lets go, moves it across onto the target.
 
-Measured with DART noise 0.1 (2026-12, 50 seeds per task, no cameras; 30 more per task with
-64x64 cameras through `collect`): 100% success on every task with `grasp_yaw="align"`; mean episode
-lengths ~40 (lift), ~77 (stack), ~134 (pick_place_can) steps at 20 Hz. With the default "keep": lift
-50/50, stack 49/50, pick_place_can 50/50 in the default collection.
-With 30% missed grasps (`collect.miss_fraction=0.3`, 2.5-4.5 cm off): 41 of the 42 such episodes
-recovered (lift 15/15, stack 16/17, pick_place_can 10/10), each ~30-60 steps longer.
-With half the other Stack episodes misplaced as well (`collect.misplace_fraction=0.5`, 2.5-4.5 cm off):
-20 of 20 corrected (8/8 more without cameras, handing over with the red cube 3.0-3.8 cm beside the green
-one at stacking height, 15-31 steps before success; decoy offsets 3.5 cm).
+Under DART noise 0.1 every expert succeeds on all or nearly all seeds of its task with either
+grasp yaw, so collection keeps almost every episode, and it recovers from nearly every decoy's
+missed grasp (`collect.miss_fraction`, 2.5-4.5 cm off) at the cost of a longer episode; the
+success counts and episode lengths are in docs/experiments/sim-log.md.
 
     expert = make_expert("stack")
     obs = env.reset(seed)
@@ -100,10 +93,11 @@ def keep_yaw(gripper_quat: np.ndarray, object_quat: np.ndarray) -> float:
 
 
 # How a pick turns the gripper about the vertical before it closes (`CollectConfig.grasp_yaw`). `keep` is the
-# default: a 64 px policy trained on 50 demos does not learn to see a cube's rotation (benchmarks/
-# vision_probe.py: the patch tower's turn estimate is barely better than "no turn"; the `align` policy's first
-# yaw command correlated -0.08 with the expert's), so `align` demos teach a turn it cannot copy and then a
-# grasp from a pose it never reaches. Lift needs no turn (50/50 seeds with `keep`), Stack rarely (49/50).
+# default: a 64 px policy trained on 50 demos does not learn to see a cube's rotation
+# (scripts/diagnostics/vision_probe.py: the patch tower's turn estimate is barely better than "no turn"; the
+# `align` policy's first yaw command did not follow the expert's), so `align` demos teach a turn it cannot
+# copy and then a grasp from a pose it never reaches. Lift needs no turn and Stack rarely does (the probe's
+# and the collection's figures: docs/experiments/sim-log.md).
 GRASP_YAWS: dict[str, Callable[[np.ndarray, np.ndarray], float]] = {
     "keep": keep_yaw,
     "align": square_grasp_yaw,
@@ -135,10 +129,6 @@ class ScriptedExpert(abc.ABC):
 
     #: the privileged-state key of the object the task picks first (what `MissedGrasp` misses)
     pick_key: str
-    #: the key of the object the picked one is placed on, and the phase that sets it down there (what
-    #: `MissedPlace` misjudges); None for tasks without one
-    place_key: str | None = None
-    place_phase: str | None = None
 
     #: proportional gains: commanded delta = gain * error (1.0 would aim at the goal in one step)
     pos_gain: float = 0.8
@@ -158,15 +148,6 @@ class ScriptedExpert(abc.ABC):
     @property
     def phase(self) -> str:
         return self._phases[self._index].name
-
-    def follow(self, other: ScriptedExpert) -> None:
-        """Be in `other`'s phase, as far into it as `other` is (same task: the plans have the same phases)."""
-        assert [p.name for p in self._phases] == [p.name for p in other._phases], "follow the same task"
-        self._index, self._steps = other._index, other._steps
-
-    def enter(self, phase: str) -> None:
-        """Start the named phase of the current plan afresh (its timeout counts from now)."""
-        self._index, self._steps = [p.name for p in self._phases].index(phase), 0
 
     @abc.abstractmethod
     def plan(self, env: SimEnv, state: State) -> list[Phase]:
@@ -190,10 +171,6 @@ class ScriptedExpert(abc.ABC):
         phase = self._phases[self._index]
         self._steps += 1
         return self._command(state, phase)
-
-    def current_action(self, env: SimEnv) -> np.ndarray:
-        """The action [7] of the current phase for the env's state, without testing whether it ended."""
-        return self._command(env.privileged_state(), self._phases[self._index])
 
     def _command(self, state: State, phase: Phase) -> np.ndarray:
         error = phase.goal(state) - state[phase.controlled]
@@ -231,7 +208,6 @@ class LiftExpert(ScriptedExpert):
 
 class StackExpert(ScriptedExpert):
     pick_key = "cubeA_pos"
-    place_key, place_phase = "cubeB_pos", "lower"
 
     def plan(self, env: SimEnv, state: State) -> list[Phase]:
         # cubeA (half size 2 cm) rests on cubeB (2.5 cm): centres 4.5 cm apart, dropped from +1 cm.
@@ -342,54 +318,6 @@ class MissedGrasp:
                 executed = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, CLOSE])
         label = self.expert.act(env)
         return label, (label if self.stage == "expert" else executed)
-
-
-class MissedPlace:
-    """A demo of correcting a misjudged placement: a decoy expert, which believes the object to place on
-    (`place_key`) lies `offset` ([3] metres, lateral) from where it is, picks, carries and sets the object
-    down over that wrong spot; just before it would let go, the expert takes over in the same phase (the one
-    that sets the object down) and moves it onto the real target. The expert labels every step, in the
-    decoy's phase: carry towards the real target, set down on it. That is the state a policy that placed by
-    a few-centimetre-wrong estimate reaches (on Stack: the red cube held beside the green one) and what
-    demos of an expert that always knows where the target is never show.
-
-        demo = MissedPlace(make_expert("stack"), make_expert("stack"), np.array([0.0, 0.03, 0.0]))
-        demo.reset(env)
-        label, executed = demo.act(env)
-    """
-
-    def __init__(self, expert: ScriptedExpert, decoy: ScriptedExpert, offset: Sequence[float]) -> None:
-        assert type(expert) is type(decoy), "the decoy runs the expert's own task"
-        if expert.place_key is None or expert.place_phase is None:
-            raise ValueError(f"{type(expert).__name__} places nothing on a target; MissedPlace needs one")
-        self.expert, self.decoy = expert, decoy
-        self.offset = np.asarray(offset, dtype=np.float64)
-        self.stage = "decoy"  # -> "expert"
-
-    def reset(self, env: SimEnv) -> None:
-        self._view = _ShiftedView(env, self.expert.place_key, self.offset)
-        self.decoy.reset(self._view)
-        self.expert.reset(env)
-        self.stage, self._placing = "decoy", False
-
-    def act(self, env: SimEnv) -> tuple[np.ndarray, np.ndarray]:
-        """(the expert's action [7], to record; the action [7] to execute)."""
-        if self.stage == "decoy":
-            executed = self.decoy.act(self._view)
-            self._placing |= self.decoy.phase == self.expert.place_phase
-            if self._placing and self.decoy.phase != self.expert.place_phase:
-                # The decoy is done setting down (next it would release) or lost the object and planned
-                # again: from here on the expert acts, from its own place phase or its own fresh plan.
-                self.stage = "expert"
-                if self.decoy.phase in PICK_PHASES:
-                    self.expert.reset(env)
-                else:
-                    self.expert.enter(self.expert.place_phase)
-            else:
-                self.expert.follow(self.decoy)
-                return self.expert.current_action(env), executed
-        label = self.expert.act(env)
-        return label, label
 
 
 EXPERTS: dict[str, type[ScriptedExpert]] = {

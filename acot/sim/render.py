@@ -5,17 +5,16 @@ a distribution shift it was never trained for, so the profile is a single value 
 both `collect` and closed-loop evaluation hand to `SimEnv`, and `env_args()` records it in
 every demo file.
 
-What the fast profile changes, measured on 2 CPU cores with Mesa llvmpipe (software EGL),
-Lift with two 64x64 cameras, one core (see benchmarks/sim_speed.py for current numbers):
+What the fast profile changes, and why; what each change buys under Mesa llvmpipe (software
+EGL) is in docs/performance.md (benchmarks/sim_speed.py for current numbers):
 
 - planar reflections off: MuJoCo draws the whole scene a second time, mirrored, for every
   reflective plane (robosuite's floor has reflectance 0.01, invisible at 64 px), which
-  quadruples the frame time under llvmpipe (~6 -> ~25 steps/s);
-- multisampling off: the offscreen buffer defaults to 4x MSAA, resolved on the CPU
-  (~25 -> ~36 steps/s);
+  multiplies the frame time several-fold under llvmpipe;
+- multisampling off: the offscreen buffer defaults to 4x MSAA, resolved on the CPU;
 - visual-only meshes simplified (see meshes.py) to `max_mesh_faces` triangles each: cost
-  follows the triangle count, and the Panda visuals hold ~168k faces (~36 -> ~85 steps/s
-  with 1000 faces per mesh; ~180 steps/s is the physics-only ceiling).
+  follows the triangle count, and the Panda visuals hold ~168k faces, far more than a 64 px
+  camera resolves (the default budget is 1000 faces per mesh).
 
 Collision geometry, physics and textured meshes (their UV maps would not survive the
 decimation) are never touched, so the dynamics are those of stock robosuite.

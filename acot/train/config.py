@@ -2,8 +2,8 @@
 
 Frozen dataclasses validated in ``__post_init__``; ``acot.configs.from_dict`` builds them from plain dicts (the
 Hydra ``train`` / ``ray`` / ``mlflow`` nodes). Defaults follow the official ACoT recipe (AdamW 0.9/0.95, eps 1e-8,
-wd 1e-10, clip 1.0, 10k warmup to 5e-5 then constant, EMA 0.999, global batch 128); the embedded CPU default in
-``configs/train/default.yaml`` only overrides what a 15-minute run needs.
+wd 1e-10, clip 1.0, 10k warmup to 5e-5 then constant, EMA 0.999, global batch 128); a recipe
+(``configs/recipe/*.yaml``, e.g. the embedded CPU one, ``sim_plain``) overrides what it needs.
 
 The batch arithmetic lives here because it is where users get it wrong: the *global* batch is the config's value
 for any number of workers, each worker takes ``global / workers`` samples per step, split into
@@ -83,7 +83,8 @@ class DataConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     # Fraction of training samples whose state token is masked out. A policy that sees the robot's own pose
     # learns to copy it and ignores the cameras (measured on `sim`: shuffling the images across a batch left
-    # its held-out error unchanged), so part of the batch must be solved from the images alone.
+    # its held-out error unchanged, docs/experiments/sim-log.md), so part of the batch must be solved from the
+    # images alone.
     state_dropout: float = 0.0
     # What each training sample is drawn uniformly over: `frames` (a task's share of the batch is its share of
     # the frames, so long tasks dominate) or `tasks` (each task an equal share, its frames uniform within).

@@ -2,9 +2,10 @@
 
     sampler   (frame, key) pairs: a pure function of (seed, step, micro-batch), so any layout/resume agrees
     dataset   images (frame cache or LeRobot video decode) + fine/coarse action chunks + state (+ the
-              environment state, a target of model.aux), normalised
+              batch extras the model's conditioning trains on, e.g. the environment state), normalised
     augment   random crop 95% + rotation +-5 deg (non-wrist cameras), colour jitter (all), per-sample seeded
-    collate   Observation (resize + tokenise) + targets + the flow noise/time draws of each sample
+    collate   Observation (resize + tokenise) + targets + the flow noise/time draws of each sample, and
+              the extras in one dict, ``batch["extras"]``
 
 Every random draw of a sample is seeded by its *key*, its global position ``step * global_batch + j`` in the
 training stream. That makes a run reproducible across worker counts (the global-batch invariance test) and
@@ -39,7 +40,9 @@ from acot.train.config import AugmentConfig, BatchLayout
 from acot.train.frame_cache import FrameCache
 
 # Tags separating the independent random streams drawn from one sample key.
-_AUGMENT, _NOISE, _STATE_DROP, _TEACHER = 1, 2, 3, 4
+_AUGMENT, _NOISE, _STATE_DROP = 1, 2, 3
+# batch extra (ConditioningConfig.extras) -> the LeRobot feature it is read from
+EXTRA_FEATURES = {"env_state": ENV_STATE}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -205,27 +208,28 @@ def augment_image(
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def check_env_state(model: ModelConfig, root: Path, env_dim: int | None, in_stats: bool) -> None:
-    """model.aux needs observation.environment_state (``env_dim`` wide, None when absent) in the dataset at
-    ``root`` and in its statistics. Called by ChunkDataset and, before Ray starts, by `acot train`."""
-    if model.aux.kind == "none":
-        return
-    if env_dim is None:
-        raise ValueError(
-            f"model.aux.kind={model.aux.kind} regresses observation.environment_state, which {root} lacks: "
-            "re-collect/convert it with the benchmark's spec.features.env_state_keys (sim: [object_offsets]) "
-            "and recompute the stats, or train the plain model with +model.aux.kind=none"
-        )
-    if not in_stats:
-        raise ValueError(
-            "the normalisation statistics have no env_state entry; recompute them with `acot stats` on "
-            f"{root} (it includes observation.environment_state when the dataset has it)"
-        )
-    if env_dim != model.aux.dim:
-        raise ValueError(
-            f"observation.environment_state of {root} has {env_dim} dims but "
-            f"model.aux.dim={model.aux.dim}; set model.aux.dim={env_dim}"
-        )
+def check_extras(model: ModelConfig, root: Path, widths: dict[str, int | None], in_stats: set[str]) -> None:
+    """The batch extras the model's conditioning trains on must be features of the dataset at ``root``
+    (``widths``: extra -> its width there, None when absent) and entries of its statistics (``in_stats``).
+    Called by ChunkDataset and, before Ray starts, by `acot train`."""
+    for name, want in model.conditioning.extras.items():
+        feature, got = EXTRA_FEATURES[name], widths.get(name)
+        if got is None:
+            raise ValueError(
+                f"model.conditioning.kind={model.conditioning.kind} trains on {feature}, which {root} lacks: "
+                "re-collect/convert it with the benchmark's spec.features.env_state_keys (sim: [object_offsets]) "
+                "and recompute the stats, or train without it: recipe=sim_plain (or model.conditioning.kind=none)"
+            )
+        if name not in in_stats:
+            raise ValueError(
+                f"the normalisation statistics have no {name} entry; recompute them with `acot stats` on "
+                f"{root} (it includes {feature} when the dataset has it)"
+            )
+        if got != want:
+            raise ValueError(
+                f"{feature} of {root} has {got} dims but the model expects {want} "
+                f"(model.conditioning.env_state_dim); the benchmark's spec.features.env_state_dim must be {got}"
+            )
 
 
 class ChunkDataset(Dataset):
@@ -261,17 +265,12 @@ class ChunkDataset(Dataset):
                 f"the dataset's actions have {table.actions.shape[1]} dims, more than model.action_dim="
                 f"{model.action_dim}; raise model.action_dim"
             )
-        env_dim = None if table.env_state is None else table.env_state.shape[1]
-        check_env_state(model, root, env_dim, "env_state" in normalizer.offset)
+        widths = {"env_state": None if table.env_state is None else table.env_state.shape[1]}
+        check_extras(model, root, widths, set(normalizer.offset))
         self.root, self.spec, self.model, self.normalizer = Path(root), spec, model, normalizer
         self.table, self.cache, self.augment, self.seed = table, frame_cache, augment, seed
         self.state_dropout = state_dropout
         self.cameras = [k for k in model.image_keys if k in spec.features.image_features]
-        # derived input -> stored camera, for the first-frame inputs the model takes (FeatureMap)
-        self.first_frames = {
-            k: src for k, src in spec.features.first_frame_features.items() if k in model.image_keys
-        }
-        self.episode_start = table.episode_start() if self.first_frames else None
         self._lerobot = None  # opened lazily, in the worker process that decodes
 
     def __len__(self) -> int:
@@ -301,17 +300,6 @@ class ChunkDataset(Dataset):
             item_ = self._decoded(index)
             images = {cam: item_[cam] for cam in self.cameras}  # float [3, h, w] in [0, 1]
             window, is_pad = item_[ACTION], item_[f"{ACTION}_is_pad"]
-        if self.first_frames:
-            start = int(self.episode_start[index])
-            if self.cache is not None:
-                first = {
-                    k: torch.from_numpy(np.array(self.cache[src][start])).permute(2, 0, 1)
-                    for k, src in self.first_frames.items()
-                }
-            else:
-                item_ = self._decoded(start)
-                first = {k: item_[src] for k, src in self.first_frames.items()}
-            images.update(first)
         rng = np.random.default_rng([self.seed, key, _AUGMENT])
         sample = {"task": self.table.tasks[int(self.table.task_index[index])], "key": key}
         for cam, image in images.items():
@@ -325,14 +313,8 @@ class ChunkDataset(Dataset):
             if self.state_dropout > 0:  # own stream: the augmentation draws stay those of a run without it
                 keep = np.random.default_rng([self.seed, key, _STATE_DROP]).random() >= self.state_dropout
                 sample[f"{STATE}_mask"] = torch.tensor(bool(keep))
-        if self.model.aux.kind != "none":
-            sample["env_state"] = self.normalizer.normalize(
-                "env_state", torch.from_numpy(self.table.env_state[index])
-            )
-            forcing = self.model.aux.teacher_forcing if self.augment is not None else 0.0  # not in validation
-            if forcing > 0:
-                forced = np.random.default_rng([self.seed, key, _TEACHER]).random() < forcing
-                sample["env_state_forced"] = torch.tensor(bool(forced))
+        for name in self.model.conditioning.extras:  # (only env_state so far: EpisodeTable's column)
+            sample[name] = self.normalizer.normalize(name, torch.from_numpy(self.table.env_state[index]))
         chunks = split_window(window.float(), is_pad.bool(), self.spec.chunk)
         pad = self.model.action_dim - window.shape[-1]  # zero action dims up to the model's width
         for name in ("actions", "coarse_actions"):
@@ -348,34 +330,34 @@ class ChunkDataset(Dataset):
 
 def flow_draws(keys: Sequence[int], seed: int, model: ModelConfig, draws: int) -> dict[str, torch.Tensor]:
     """Noise and flow time of each sample's ``draws`` draws, observation-major as compute_loss expects, and
-    with env_state_guide's `aux.feed_noise` the standard-normal noise of each sample's fed state (one per
-    observation): keyed by the sample, so resume and the worker count leave every draw as it was."""
+    the standard-normal draws of the conditioning (ConditioningConfig.draws, one per observation): keyed by
+    the sample, so resume and the worker count leave every draw as it was."""
     flow: FlowConfig = model.flow
-    feed_noise = model.aux.kind == "env_state_guide" and model.aux.feed_noise > 0
-    noise, coarse, time, feed = [], [], [], []
+    extra_widths = model.conditioning.draws
+    noise, coarse, time = [], [], []
+    extra: dict[str, list[np.ndarray]] = {name: [] for name in extra_widths}
     for key in keys:
         rng = np.random.default_rng([seed, int(key), _NOISE])
         noise.append(rng.standard_normal((draws, model.action_horizon, model.action_dim), dtype=np.float32))
         coarse.append(rng.standard_normal((draws, model.ref_horizon, model.action_dim), dtype=np.float32))
         t = rng.beta(flow.time_beta_alpha, flow.time_beta_beta, draws) * flow.time_scale + flow.time_offset
         time.append(t.astype(np.float32))
-        if feed_noise:  # drawn last, so the flow draws are the same with and without it
-            feed.append(rng.standard_normal((1, model.aux.dim), dtype=np.float32))
-    out = {
+        for name, width in extra_widths.items():  # drawn last, so the flow draws are the same without them
+            extra[name].append(rng.standard_normal((1, width), dtype=np.float32))
+    return {
         "noise": torch.from_numpy(np.concatenate(noise)),  # [b * draws, H, a]
         "coarse_noise": torch.from_numpy(np.concatenate(coarse)),  # [b * draws, H_ref, a]
         "time": torch.from_numpy(np.concatenate(time)),  # [b * draws]
+        "extras": {name: torch.from_numpy(np.concatenate(v)) for name, v in extra.items()},  # [b, f]
     }
-    if feed_noise:
-        out["feed_noise"] = torch.from_numpy(np.concatenate(feed))  # [b, e]
-    return out
 
 
 TARGET_KEYS = ("actions", "action_is_pad", "coarse_actions", "coarse_is_pad")
 
 
 class Collate:
-    """List of samples -> {"obs": Observation, targets, masks, flow draws, "key"} (runs in loader workers)."""
+    """List of samples -> {"obs": Observation, targets, masks, flow draws, "extras", "key"} (runs in loader
+    workers)."""
 
     def __init__(self, model: ModelConfig, seed: int, noise_draws: int):
         self.model, self.seed, self.noise_draws = model, seed, noise_draws
@@ -384,13 +366,15 @@ class Collate:
     def __call__(self, samples: list[dict]) -> dict:
         batch = torch.utils.data.default_collate(samples)
         obs = Observation.from_batch(batch, self.model, self.tokenizer)
-        out = {
+        draws = flow_draws(batch["key"].tolist(), self.seed, self.model, self.noise_draws)
+        extras = {name: batch[name] for name in self.model.conditioning.extras}
+        return {
             "obs": obs,
-            **{k: batch[k] for k in (*TARGET_KEYS, "env_state", "env_state_forced") if k in batch},
+            **{k: batch[k] for k in TARGET_KEYS},
+            **draws,
+            "extras": {**extras, **draws["extras"]},
+            "key": batch["key"],
         }
-        out.update(flow_draws(batch["key"].tolist(), self.seed, self.model, self.noise_draws))
-        out["key"] = batch["key"]
-        return out
 
 
 def make_loader(

@@ -30,14 +30,15 @@ from acot.train import data as D
 from acot.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from acot.train.config import BatchLayout, TrainConfig
 from acot.train.ema import EMA
-from acot.train.evaluate import evaluate
 from acot.train.frame_cache import cache_bytes, open_frame_cache
 from acot.train.schedule import build_scheduler
 from acot.train.step import LOSS_KEYS, FlowLoss, TrainState, to_device, train_step
 from acot.train.tracking import HistorySink, MetricSink, MlflowSink
+from acot.train.validation import validation_metrics
 
 log = logging.getLogger(__name__)
 RESULT_FILE = "train_result.json"
+INIT_REPORT = "init_report.json"  # the pi0.5 mapping report of model.init, written by rank 0
 # Config fields that may change between a run and its resumption (they do not change what is learned).
 RESUMABLE = ("steps", "fail_at_step", "log_every", "eval_every", "checkpoint", "data.loader_workers")
 
@@ -81,12 +82,33 @@ class InjectedFault(RuntimeError):
     """Raised by ``train.fail_at_step`` to exercise restart-and-resume."""
 
 
+def check_init(model: ModelConfig) -> None:
+    """A model whose LLM is frozen must start from pretrained weights: a frozen random LLM is never intended."""
+    if model.init is not None:
+        path = Path(model.init).expanduser()
+        if not (path.is_file() or (path / "model.safetensors").is_file()):
+            raise ValueError(
+                f"model.init={model.init}: no pi0.5 checkpoint there; give LeRobot's pi05 model.safetensors "
+                "or the directory holding it (docs/model.md)"
+            )
+        return
+    frozen = [name for name in ("llm", "embedder") if getattr(model.freeze, name)]
+    if frozen:
+        raise ValueError(
+            f"model.freeze.{frozen[0]}=true freezes the LLM, but model.init is not set: it would stay at its "
+            "random initialisation. Set model.init=<a LeRobot pi05 checkpoint> (docs/model.md), or train it "
+            "from scratch with model.freeze.llm=false model.freeze.embedder=false"
+        )
+
+
 def train(job: TrainJob, env: Dist) -> dict[str, Any]:
     cfg, run_dir = job.train, Path(job.run_dir)
     layout = cfg.batch_layout(env.world_size)
     state, counters = build_state(job, env)
     train_data, val_batches = build_data(job, env, layout, state.step)
     sinks = _sinks(job) if env.rank == 0 else []
+    if counters.get("init") and state.step == 0:
+        _emit(sinks, {f"init/{k}": float(v) for k, v in counters["init"].items()}, 0)
     autocast = torch.bfloat16 if _use_bf16(cfg, env) else None
     meter, start_step, t_start = _Meter(), state.step, time.perf_counter()
     batches = iter(train_data)
@@ -119,6 +141,7 @@ def train(job: TrainJob, env: Dist) -> dict[str, Any]:
         **counters["last"],
         "train_seconds": counters["train_seconds"],
         "steps_this_attempt": trained,
+        "init": counters.get("init"),
     }
     if env.rank == 0:
         write_json(run_dir / RESULT_FILE, result)  # the driver reads it after the workers exit
@@ -134,7 +157,12 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
     """Policy (seeded, identical on every rank), DDP/FSDP2 wrapping, AdamW, schedule, EMA; resumed if possible."""
     cfg = job.train
     torch.manual_seed(cfg.seed)
-    policy = ACoTPolicy(job.model).to(env.device)
+    policy = ACoTPolicy(job.model)
+    counters: dict[str, Any] = {"resumes": 0, "samples": 0, "train_seconds": 0.0, "last": {}}
+    latest = latest_checkpoint(Path(job.run_dir) / "checkpoints")
+    if job.model.init is not None and latest is None:  # a resumed run restores its own weights instead
+        counters["init"] = _init_from_pi05(policy, job, env)
+    policy = policy.to(env.device)
     if env.device.type == "cuda":
         cast_frozen(policy, getattr(torch, job.model.freeze.frozen_dtype))
     loss_fn: torch.nn.Module = FlowLoss(policy, cfg.noise_draws)
@@ -145,8 +173,9 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
         loss_fn = torch.nn.parallel.DistributedDataParallel(loss_fn, device_ids=device_ids)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     o = cfg.optim
-    # Fused AdamW: one kernel over all parameters instead of ~10 ops per tensor (a tenth of a small-preset CPU
-    # step otherwise); FSDP2's DTensor shards keep the default foreach implementation.
+    # Fused AdamW: one kernel over all parameters instead of ~10 ops per tensor (a noticeable share of a
+    # small-preset CPU step otherwise, docs/performance.md); FSDP2's DTensor shards keep the default foreach
+    # implementation.
     optimizer = torch.optim.AdamW(
         trainable,
         lr=o.lr,
@@ -158,8 +187,6 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
     scheduler = build_scheduler(optimizer, o, cfg.steps)
     ema = EMA(policy, cfg.ema_decay) if cfg.ema_decay is not None else None
     state = TrainState(policy, loss_fn, optimizer, scheduler, ema)
-    counters: dict[str, Any] = {"resumes": 0, "samples": 0, "train_seconds": 0.0, "last": {}}
-    latest = latest_checkpoint(Path(job.run_dir) / "checkpoints")
     if latest is not None:
         saved = load_checkpoint(latest, policy=policy, optimizer=optimizer, scheduler=scheduler, ema=ema)
         _check_resumable(saved["config"], job.resolved_config(), latest)
@@ -168,6 +195,18 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
         if env.rank == 0:
             log.info("resumed from %s (step %d, resume #%d)", latest, state.step, counters["resumes"])
     return state, counters
+
+
+def _init_from_pi05(policy: ACoTPolicy, job: TrainJob, env: Dist) -> dict[str, int]:
+    """Load model.init into the policy (every rank reads the memory-mapped file itself: no broadcast of 3B
+    weights through the process group); rank 0 writes the full mapping report. -> its counts."""
+    from acot.model.weights import init_from_pi05
+
+    report = init_from_pi05(policy, job.model.init, job.model.init_allow)
+    if env.rank == 0:
+        write_json(Path(job.run_dir) / INIT_REPORT, {"checkpoint": str(job.model.init), **report.as_dict()})
+        log.info("model.init %s: %s", job.model.init, report.summary())
+    return report.as_dict()["counts"]
 
 
 def _fully_shard(policy: ACoTPolicy, loss_fn: torch.nn.Module) -> torch.nn.Module:
@@ -252,7 +291,7 @@ def build_data(job: TrainJob, env: Dist, layout: BatchLayout, start_step: int):
 
 def _frame_cache(job: TrainJob, env: Dist):
     cfg = job.train.data
-    cameras = list(job.spec.features.sources(job.model.image_keys))
+    cameras = [k for k in job.spec.features.image_features if k in job.model.image_keys]
     use = cfg.frame_cache
     if use is None:
         use = cache_bytes(job.dataset, cameras) <= cfg.cache_max_gib * 2**30
@@ -335,7 +374,7 @@ def _validate(state: TrainState, job: TrainJob, batches: list[dict], env: Dist, 
     try:
         ctx = state.ema.swapped_in(model) if state.ema is not None else contextlib.nullcontext()
         with ctx:
-            return evaluate(model, batches, job.spec, _normalizer(job), job.train, autocast)
+            return validation_metrics(model, batches, job.spec, _normalizer(job), job.train, autocast)
     finally:
         model.train()
 

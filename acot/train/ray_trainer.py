@@ -69,7 +69,8 @@ def runtime_env() -> dict[str, Any]:
 
 
 # Without the dashboard (we never start it: it costs a core here) Ray's state API is absent, and Train's
-# placement-group cleaner warns about that every second for the whole run: ~900 lines per 13-minute training.
+# placement-group cleaner warns about that every second for the whole run, burying the training log
+# (docs/performance.md).
 _NOISY_LOGGERS = ("ray.train.v2._internal.execution.controller.placement_group_cleaner",)
 
 

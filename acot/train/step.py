@@ -18,9 +18,7 @@ from acot.model.policy import ACoTPolicy
 from acot.train.ema import EMA
 
 TARGETS = ("actions", "coarse_actions", "action_is_pad", "coarse_is_pad", "noise", "coarse_noise", "time")
-# with an environment-state target (model.aux); feed_noise with env_state_guide's aux.feed_noise
-OPTIONAL_TARGETS = ("env_state", "env_state_forced", "feed_noise")
-LOSS_KEYS = ("loss", "action_flow", "ear_flow", "aux")  # None (skipped) where the variant lacks the part
+LOSS_KEYS = ("loss", "action_flow", "ear_flow", "aux")  # None (skipped) where the model lacks the part
 
 
 class FlowLoss(nn.Module):
@@ -31,20 +29,23 @@ class FlowLoss(nn.Module):
         self.policy, self.noise_draws = policy, noise_draws
 
     def forward(self, obs: Observation, **targets: torch.Tensor) -> dict[str, torch.Tensor | None]:
-        return self.policy.compute_loss(
-            obs,
-            targets["actions"],
-            targets["coarse_actions"],
-            self.noise_draws,
-            targets["action_is_pad"],
-            targets["coarse_is_pad"],
-            noise=targets["noise"],
-            coarse_noise=targets["coarse_noise"],
-            time=targets["time"],
-            env_state=targets.get("env_state"),
-            env_state_forced=targets.get("env_state_forced"),
-            feed_noise=targets.get("feed_noise"),
-        )
+        return batch_loss(self.policy, {**targets, "obs": obs}, self.noise_draws)
+
+
+def batch_loss(policy: ACoTPolicy, batch: dict, noise_draws: int) -> dict[str, torch.Tensor | None]:
+    """compute_loss on a collated batch (acot/train/data.Collate, to_device's keys) with its own flow draws."""
+    return policy.compute_loss(
+        batch["obs"],
+        batch["actions"],
+        batch["coarse_actions"],
+        noise_draws,
+        batch["action_is_pad"],
+        batch["coarse_is_pad"],
+        noise=batch["noise"],
+        coarse_noise=batch["coarse_noise"],
+        time=batch["time"],
+        extras=batch.get("extras"),
+    )
 
 
 @dataclass
@@ -58,7 +59,9 @@ class TrainState:
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    out = {k: v.to(device, non_blocking=True) for k, v in batch.items() if k in TARGETS + OPTIONAL_TARGETS}
+    """The model's inputs of a collated batch (acot/train/data.Collate) on ``device``."""
+    out = {k: v.to(device, non_blocking=True) for k, v in batch.items() if k in TARGETS}
+    out["extras"] = {k: v.to(device, non_blocking=True) for k, v in batch.get("extras", {}).items()}
     out["obs"] = batch["obs"].to(device)
     return out
 

@@ -14,7 +14,8 @@ env:
   budget: openpi           # openpi (220/280/300/520) | official (3x, the ACoT paper's) | a step count
   camera_size: 256
   render: {}             # RenderProfile overrides of stock robosuite rendering (LIBERO's demos were
-                         # rendered stock); {reflections: false, multisamples: 0} is ~2.5x faster
+                         # rendered stock); {reflections: false, multisamples: 0} is much faster
+                         # (docs/performance.md)
   settle_steps: 10
   python: null             # e.g. /opt/libero/bin/python
   config_path: null        # LIBERO_CONFIG_PATH for the env process

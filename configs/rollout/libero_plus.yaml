@@ -1,5 +1,5 @@
 # LIBERO-Plus: the LIBERO tasks under 7 perturbation dimensions, one severity; per-dimension success.
-# Use with benchmark=libero (same data conventions): acot rollout benchmark=libero rollout=libero_plus ...
+# The default of benchmark=libero_plus; `acot rollout benchmark=libero rollout=libero_plus` also works.
 defaults:
   - common
   - _self_
@@ -14,7 +14,8 @@ env:
   budget: openpi
   camera_size: 256
   render: {}             # RenderProfile overrides of stock robosuite rendering (LIBERO's demos were
-                         # rendered stock); {reflections: false, multisamples: 0} is ~2.5x faster
+                         # rendered stock); {reflections: false, multisamples: 0} is much faster
+                         # (docs/performance.md)
   settle_steps: 10
   python: null
   config_path: null

@@ -71,37 +71,3 @@ def test_default_episodes_are_the_training_split(dataset):
 
     _, val = split_episodes(np.arange(4), 0.25, seed=3)
     assert held_out_episodes(dataset, OpenLoopConfig(val_fraction=0.25, split_seed=3)) == val.tolist()
-
-
-def test_first_frame_inputs_are_each_episodes_first_front_image(dataset):
-    """With first_frame_cameras the policy is shown its episode's first front image beside the current one,
-    also for episodes whose first frame is not one of the scored (strided) frames."""
-    import dataclasses
-
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    spec = dataclasses.replace(
-        SPEC, features=dataclasses.replace(SPEC.features, first_frame_cameras=("front",))
-    )
-    ds = LeRobotDataset("local/y", root=dataset)
-    first = {}  # episode -> its first front image, uint8 HWC
-    for i in range(len(ds)):
-        item = ds[i]
-        if int(item["frame_index"]) == 0:
-            image = np.asarray(item["observation.images.front"])
-            first[int(item["episode_index"])] = np.round(np.moveaxis(image, 0, -1) * 255).astype(np.uint8)
-    replay = ReplayPolicy(dataset, [0, 0, 0])
-    shown = []
-
-    class Checking:
-        def infer_batch(self, observations, seeds):
-            for obs in observations:
-                i = int(np.argmin(np.abs(replay.states - obs["observation.state"]).sum(axis=1)))
-                shown.append((int(replay.episode[i]), obs["observation.images.front_first"]))
-            return replay.infer_batch(observations, seeds)
-
-    m = evaluate_openloop(Checking(), dataset, spec, OpenLoopConfig(episodes=(1, 3), stride=5, batch_size=2))
-    assert m["mse"] == pytest.approx(0, abs=1e-10)
-    assert {e for e, _ in shown} == {1, 3} and len(shown) == m["frames"]
-    for episode, image in shown:
-        np.testing.assert_array_equal(image, first[episode])

@@ -10,7 +10,7 @@ import ray
 
 from acot.eval.metrics import EpisodeResult
 from acot.eval.results import ResultLog
-from acot.eval.rollout import LocalBatchCall, RolloutConfig, evaluate
+from acot.eval.rollout import LocalBatchCall, RolloutConfig, run_rollouts
 from acot.serve.server import PolicyServer, ServerConfig
 from tests.eval.fakes import SPACE, NoisyPController, ReachSuite, make_policy
 
@@ -27,7 +27,7 @@ def outcome(results: list[EpisodeResult]) -> list[tuple]:
 def run(tmp_path, name, suite=None, **cfg):
     cfg = RolloutConfig(**{"episodes": 4, "progress": False, "replan_steps": 3, **cfg})
     log = ResultLog(tmp_path / name / "episodes.jsonl", FINGERPRINT)
-    results = evaluate(suite or ReachSuite(), cfg, log, space=SPACE, horizon=4, policy=make_policy)
+    results = run_rollouts(suite or ReachSuite(), cfg, log, space=SPACE, horizon=4, policy=make_policy)
     return results, log
 
 
@@ -155,22 +155,22 @@ def test_policy_batch_shape_is_fixed(tmp_path):
     policy = NoisyPController()
     cfg = RolloutConfig(episodes=1, workers=0, policy_batch=3, progress=False)
     log = ResultLog(tmp_path / "b.jsonl", FINGERPRINT)
-    evaluate(ReachSuite(), cfg, log, space=SPACE, horizon=4, policy=lambda: policy)
+    run_rollouts(ReachSuite(), cfg, log, space=SPACE, horizon=4, policy=lambda: policy)
     assert policy.calls and all(call == (1, 3) for call in policy.calls)
 
 
 def test_reference_rows_need_no_policy(tmp_path):
     cfg = RolloutConfig(episodes=2, workers=0, method="random", progress=False)
-    results = evaluate(ReachSuite(), cfg, ResultLog(tmp_path / "r.jsonl", {}), space=SPACE, horizon=4)
+    results = run_rollouts(ReachSuite(), cfg, ResultLog(tmp_path / "r.jsonl", {}), space=SPACE, horizon=4)
     assert len(results) == 4 and all(r.chunks >= 1 for r in results)
     cfg = dataclasses.replace(cfg, method="expert")
     with pytest.raises(ValueError, match="needs the sim suite"):
-        evaluate(ReachSuite(), cfg, ResultLog(tmp_path / "e.jsonl", {}), space=SPACE, horizon=4)
+        run_rollouts(ReachSuite(), cfg, ResultLog(tmp_path / "e.jsonl", {}), space=SPACE, horizon=4)
 
 
 def test_policy_method_without_policy_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="needs a policy"):
-        evaluate(
+        run_rollouts(
             ReachSuite(),
             RolloutConfig(workers=0),
             ResultLog(tmp_path / "x.jsonl", {}),

@@ -38,10 +38,8 @@ def project(tmp_path_factory):
     params["collect"].update(episodes_per_task=2, workers=1)
     params["convert"]["workers"] = 1
     # Smoke sizes for the later stages: a few optimiser steps of the tiny model on one Ray worker.
-    if "train" in params:
-        params["model"]["preset"] = "tiny"
-        params["train"].update(steps=4, global_batch_size=4)
-        params["ray"]["num_workers"] = 1
+    params["recipe"] = "smoke"
+    params["ray"]["num_workers"] = 1
     if "rollout" in params:
         params["rollout"].update(episodes=1, workers=1)
     (work / "params.yaml").write_text(yaml.safe_dump(params))

@@ -1,53 +1,51 @@
-"""Action-Guided Prediction: which guidance module each variant builds, and what `agp.skip` changes."""
+"""Action-Guided Prediction: which guidance module each variant builds, and the official fusion's form."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 import torch
+from torch import nn
 
-from acot.model.agp import DualGuidance, NoGuidance, SingleGuidance, Skip, build_guidance
-from acot.model.config import AGPConfig
+from acot.model.agp import DualGuidance, NoGuidance, SingleGuidance, build_guidance
 from tests.model.helpers import tiny_config
 
 
 @pytest.mark.parametrize(
-    ("variant", "module"),
-    [("baseline", NoGuidance), ("ear", SingleGuidance), ("iar", SingleGuidance), ("ear_iar", DualGuidance)],
+    ("variant", "module", "source"),
+    [
+        ("baseline", NoGuidance, None),
+        ("ear", SingleGuidance, "explicit"),
+        ("iar", SingleGuidance, "implicit"),
+        ("ear_iar", DualGuidance, None),
+    ],
 )
-def test_each_variant_builds_its_guidance_and_skip_wraps_it(variant, module):
-    cfg = tiny_config(variant)
-    assert type(build_guidance(cfg)) is module
-    wrapped = build_guidance(dataclasses.replace(cfg, agp=AGPConfig(num_heads=cfg.agp.num_heads, skip=True)))
-    assert type(wrapped) is (module if variant == "baseline" else Skip)  # the baseline has nothing to skip
-    if variant != "baseline":
-        assert type(wrapped.inner) is module
+def test_each_variant_builds_its_guidance(variant, module, source):
+    guidance = build_guidance(tiny_config(variant))
+    assert type(guidance) is module
+    if source is not None:
+        assert guidance.source == source
 
 
-def _spread(tokens: torch.Tensor) -> float:
-    """How different the H action tokens of a sample are from each other, relative to their size."""
-    return float((tokens - tokens.mean(dim=1, keepdim=True)).norm() / tokens.norm())
-
-
-def test_skip_keeps_each_noisy_action_token_distinct_at_initialisation():
-    # What the skip option (off by default) is for: the official fusion ends in self-attention over the
-    # action tokens, uniform at init, so every token leaves it (almost) equal and thousands of times smaller;
-    # the expert is first handed no information about which noisy action is which.
+@pytest.mark.parametrize("variant", ["ear", "iar"])
+def test_single_guidance_fusion_is_the_official_linear_map(variant):
+    """As in the official model: three Linear layers (2w -> w -> w -> w) with no activation between them,
+    so the fusion is one affine map: fusion(a + b) + fusion(0) == fusion(a) + fusion(b)."""
     torch.manual_seed(0)
-    cfg = tiny_config("ear_iar")
-    width, ear_width = cfg.action_expert.width, cfg.ear_expert.width
-    tokens = torch.randn(4, cfg.action_horizon, width)
-    guides = {"explicit": torch.randn(4, cfg.ref_horizon, ear_width), "implicit": torch.randn(4, 3, width)}
-    official = DualGuidance(width, ear_width, cfg.agp.num_heads)
-    for module in official.modules():  # the policy's initialisation: N(0, 0.02), zero biases
-        if isinstance(module, torch.nn.Linear):
-            torch.nn.init.normal_(module.weight, std=0.02)
-            torch.nn.init.zeros_(module.bias)
+    cfg = tiny_config(variant)
+    width = cfg.action_expert.width
+    fusion = build_guidance(cfg).fusion
+    layers = list(fusion.children())
+    assert len(layers) == 3 and all(type(layer) is nn.Linear for layer in layers)
+    assert [(layer.in_features, layer.out_features) for layer in layers] == [
+        (2 * width, width),
+        (width, width),
+        (width, width),
+    ]
     with torch.no_grad():
-        plain = official(tokens, guides)
-        skipped = Skip(official)(tokens, guides)
-    assert _spread(tokens) > 0.9
-    assert _spread(plain) < 0.05 and plain.norm() < 0.05 * tokens.norm()
-    assert _spread(skipped) > 0.9
-    torch.testing.assert_close(skipped - tokens, plain)
+        for layer in layers:  # well away from zero, so a nonlinearity between them would show
+            layer.weight.normal_(std=1.0 / layer.in_features**0.5)
+            layer.bias.normal_()
+        a, b = torch.randn(2, 5, 2 * width), torch.randn(2, 5, 2 * width)
+        lhs = fusion(a + b) + fusion(torch.zeros_like(a))
+        rhs = fusion(a) + fusion(b)
+    torch.testing.assert_close(lhs, rhs, atol=1e-5, rtol=0)

@@ -10,6 +10,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from acot.model.config import (
+    ConditioningConfig,
     GemmaConfig,
     IARConfig,
     ModelConfig,
@@ -108,23 +109,41 @@ def test_hydra_yaml_selects_the_preset(name):
     assert model_config_from_dict(node) == get_preset(name)
 
 
-def test_vision_stem_choices_are_validated():
-    from acot.model.config import VisionConfig
+def test_removed_options_are_rejected_by_name():
+    """model.aux and the vision keypoint / stem options are gone (model.conditioning replaces them): a stale
+    override fails naming the key instead of being ignored."""
+    with pytest.raises(ValueError, match="unknown model config key 'aux'"):
+        model_config_from_dict({"preset": "tiny", "aux": {"kind": "env_state_guide"}})
+    for key in ("keypoints", "keypoint_feed", "keypoint_readout", "keypoint_heat", "stem", "stem_channels"):
+        with pytest.raises(ValueError, match=f"unknown model config key 'vision.{key}'"):
+            model_config_from_dict({"preset": "tiny", "vision": {key: 1}})
+    with pytest.raises(ValueError, match="unknown model config key 'agp.skip'"):
+        model_config_from_dict({"preset": "tiny", "agp": {"skip": True}})
 
-    with pytest.raises(ValueError, match="Did you mean 'conv'"):
-        VisionConfig(stem="cnv")
-    with pytest.raises(ValueError, match="must be a power of 2"):
-        VisionConfig(stem="conv", patch_size=14)
-    assert VisionConfig(stem="conv", patch_size=16).stem == "conv"
-    with pytest.raises(ValueError, match="vision.keypoints=-1"):
-        VisionConfig(keypoints=-1)
-    with pytest.raises(ValueError, match="stem_channels must be a positive integer"):
-        VisionConfig(stem="conv", patch_size=16, stem_channels=0)
-    with pytest.raises(ValueError, match="Did you mean 'summary'"):
-        VisionConfig(keypoints=16, keypoint_readout="sumary")
-    with pytest.raises(ValueError, match="keypoint_channels must be a positive integer"):
-        VisionConfig(keypoints=16, keypoint_channels=0)
-    with pytest.raises(ValueError, match="Did you mean 'raw'"):
-        VisionConfig(keypoints=16, keypoint_heat="rwa")
-    with pytest.raises(ValueError, match="initial softmax temperature must be > 0"):
-        VisionConfig(keypoints=16, keypoint_temperature=0.0)
+
+def test_conditioning_from_dict_and_its_prefix_token():
+    cfg = model_config_from_dict(
+        {"preset": "tiny", "conditioning": {"kind": "object_state", "env_state_dim": 3, "feed_noise": 0.3}}
+    )
+    assert cfg.conditioning == ConditioningConfig(kind="object_state", env_state_dim=3, feed_noise=0.3)
+    tiny = get_preset("tiny")
+    assert tiny.conditioning == ConditioningConfig()  # the presets are the official model
+    assert cfg.image_tokens == tiny.image_tokens + 1 == (32 // 8) ** 2 + 1  # the keypoint summary token
+    assert model_config_from_dict(json.loads(json.dumps(model_config_to_dict(cfg)))) == cfg
+    with pytest.raises(ValueError, match="env_state_dim"):
+        model_config_from_dict({"preset": "tiny", "conditioning": {"kind": "object_state"}})
+
+
+def test_init_and_its_allowances():
+    cfg = model_config_from_dict(
+        {"preset": "tiny", "init": "/ckpt/pi05", "init_allow": ["missing", "shape_mismatch"]}
+    )
+    assert cfg.init == "/ckpt/pi05" and cfg.init_allow == ("missing", "shape_mismatch")
+    assert model_config_from_dict(json.loads(json.dumps(model_config_to_dict(cfg)))) == cfg
+    assert ModelConfig().init is None and ModelConfig().init_allow == ()
+    with pytest.raises(
+        ValueError, match=r"\['mismatch'\] not in \('missing', 'shape_mismatch', 'unexpected'\)"
+    ):
+        dataclasses.replace(ModelConfig(), init="/ckpt", init_allow=("missing", "mismatch"))
+    with pytest.raises(ValueError, match="model.init, which is not set"):
+        dataclasses.replace(ModelConfig(), init_allow=("missing",))

@@ -89,3 +89,23 @@ def test_flops_of_inference_can_be_counted(extractor):
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         iar(cache, mask)
     assert counter.get_total_flops() > 0
+
+
+def test_query_counts_default_to_the_official_ones():
+    """num_queries=None: one learned query per layer for downsample, eight for learnable_queries (the
+    official counts); a set num_queries overrides both."""
+    assert IARConfig().num_queries is None and IARConfig().queries == 1
+    assert IARConfig(extractor="learnable_queries").queries == 8
+    assert IARConfig(extractor="attention_pooling").queries == 1
+    assert IARConfig(num_queries=3).queries == 3
+    assert IARConfig(extractor="learnable_queries", num_queries=3).queries == 3
+    with pytest.raises(ValueError, match="num_queries must be a positive integer"):
+        IARConfig(num_queries=0)
+    for extractor, num_queries, count in [
+        ("downsample", None, 1),
+        ("learnable_queries", None, 8),
+        ("downsample", 3, 3),
+    ]:
+        cfg = _cfg(extractor, num_queries=num_queries)
+        queries = ImplicitActionReasoner(cfg).extractor.query.queries
+        assert queries.shape == (cfg.llm.depth, count, cfg.llm.head_dim), extractor

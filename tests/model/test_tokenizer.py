@@ -24,8 +24,9 @@ from tests.model.helpers import tiny_config
 
 
 def test_prompt_formats():
-    assert format_prompt(" pick_up the\ncube ", None) == "pick up the cube\n"
-    assert format_prompt("lift", [0, 255]) == "Task: lift, State: 0 255;\nAction: "
+    # the text segments, each encoded on its own after <bos>: openpi encodes the newline separately
+    assert format_prompt(" pick_up the\ncube ", None) == ("pick up the cube", "\n")
+    assert format_prompt("lift", [0, 255]) == ("Task: lift, State: 0 255;\nAction: ",)
     assert discretize_state(np.array([-1.0, -0.999, 0.0, 0.999, 1.0, 7.0])).tolist() == [
         0,
         0,

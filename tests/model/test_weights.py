@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import pytest
 import torch
 from safetensors.torch import save_file
 
-from acot.model.config import ModelConfig, model_config_to_dict
+from acot.model.config import ConditioningConfig, ModelConfig, model_config_to_dict
 from acot.model.policy import ACoTPolicy
-from acot.model.weights import _upgrade, init_from_pi05, load_policy, save_policy
+from acot.model.weights import FORMAT_VERSION, init_from_pi05, load_policy, save_policy
 from tests.model.helpers import make_observation, tiny_config
 
 
@@ -39,33 +38,44 @@ def test_save_load_round_trip(tmp_path):
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_policy_saved_before_keypoint_heat_loads_with_raw_heatmaps(tmp_path):
-    """A config.json without vision.keypoint_heat was trained on raw heatmaps: it must load as raw whatever
-    the default (raw today), or a change of default would silently change what its keypoints compute."""
+def test_object_state_policy_round_trips(tmp_path):
+    """The conditioning's weights (keypoint net, head, feeds) and its config survive saving."""
     torch.manual_seed(0)
-    base = tiny_config("ear_iar")
-    cfg = dataclasses.replace(base, vision=dataclasses.replace(base.vision, keypoints=4, keypoint_heat="raw"))
-    policy = ACoTPolicy(cfg)
-    out = save_policy(tmp_path / "policy", policy, cfg)
+    conditioning = ConditioningConfig(kind="object_state", env_state_dim=3, feed_noise=0.2, keypoints=4)
+    cfg = tiny_config("ear_iar", conditioning=conditioning)
+    policy = ACoTPolicy(cfg).eval()
+    loaded, loaded_cfg, _ = load_policy(save_policy(tmp_path / "policy", policy, cfg))
+    assert loaded_cfg == cfg and loaded_cfg.conditioning == conditioning
+    loaded.eval()
+    obs = make_observation(cfg, batch=2)
+    g = torch.Generator().manual_seed(1)
+    noise = torch.randn(2, cfg.action_horizon, cfg.action_dim, generator=g)
+    coarse = torch.randn(2, cfg.ref_horizon, cfg.action_dim, generator=g)
+    a = policy.sample_actions(obs, 2, 2, noise=noise, coarse_noise=coarse)
+    b = loaded.sample_actions(obs, 2, 2, noise=noise, coarse_noise=coarse)
+    assert set(a) == set(b) == {"actions", "coarse_actions", "env_state"}
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("version", [1, None, "2"])
+def test_a_policy_of_another_format_version_is_refused_clearly(tmp_path, version):
+    """Format 1 (model.aux and the vision keypoint options) is not upgraded: loading it names the version,
+    the one this acot writes and what to do, instead of failing on an unknown config key."""
+    cfg = tiny_config("baseline")
+    out = save_policy(tmp_path / "policy", ACoTPolicy(cfg), cfg)
     meta = json.loads((out / "config.json").read_text())
-    del meta["model"]["vision"]["keypoint_heat"]
+    assert meta["format_version"] == FORMAT_VERSION == 2
+    if version is None:
+        del meta["format_version"]
+    else:
+        meta["format_version"] = version
     (out / "config.json").write_text(json.dumps(meta))
-    loaded, loaded_cfg, _ = load_policy(out)
-    assert loaded_cfg == cfg and loaded_cfg.vision.keypoint_heat == "raw"
-    image = torch.rand(2, 3, cfg.image_size, cfg.image_size) * 2 - 1
-    with torch.no_grad():
-        torch.testing.assert_close(loaded.vlm.vision.keypoints(image), policy.vlm.vision.keypoints(image))
-    # a policy saved today keeps the field as written
-    standardized = dataclasses.replace(
-        cfg, vision=dataclasses.replace(cfg.vision, keypoint_heat="standardized")
-    )
-    save_policy(tmp_path / "new", ACoTPolicy(standardized), standardized)
-    assert load_policy(tmp_path / "new")[1].vision.keypoint_heat == "standardized"
-    # the upgrade is explicit, not the default showing through
-    assert _upgrade({"vision": {"keypoints": 4}})["vision"]["keypoint_heat"] == "raw"
-    assert (
-        _upgrade({"vision": {"keypoint_heat": "standardized"}})["vision"]["keypoint_heat"] == "standardized"
-    )
+    with pytest.raises(
+        ValueError,
+        match=rf"(?s)config.json: unsupported format_version {version!r} \(this acot writes 2\).*retrain",
+    ):
+        load_policy(out)
 
 
 def test_save_replaces_existing_directory_atomically(tmp_path):
@@ -210,11 +220,30 @@ def test_init_from_pi05_is_strict_unless_allowed(tmp_path):
     before = policy.vlm.embedder.weight.clone()
     with pytest.raises(ValueError, match="(?s)missing .*unexpected"):
         init_from_pi05(policy, tmp_path / "m.safetensors")
+    # each allowance relaxes its own fault only
+    with pytest.raises(ValueError, match=r"does not match the model \(unexpected\)"):
+        init_from_pi05(policy, tmp_path / "m.safetensors", allow=("missing",))
+    with pytest.raises(ValueError, match=r"does not match the model \(missing\)"):
+        init_from_pi05(policy, tmp_path / "m.safetensors", allow=["unexpected", "shape_mismatch"])
     assert torch.equal(policy.vlm.embedder.weight, before)  # nothing written when it raises
-    report = init_from_pi05(policy, tmp_path / "m.safetensors", allow_missing=True)
+    report = init_from_pi05(policy, tmp_path / "m.safetensors", allow={"missing", "unexpected"})
     assert report.missing == ["decoder.experts.llm.layers.0.mlp.up_proj.weight"]
     assert report.unexpected == ["model.some_new_head.weight"]
     assert not torch.equal(policy.vlm.embedder.weight, before)
+
+
+def test_init_from_pi05_errors_name_the_config_option(tmp_path):
+    """The refusal says which `model.init_allow` entries would load what matches (and nothing else)."""
+    cfg = tiny_config("ear")
+    ckpt = lerobot_pi05_state(cfg)
+    del ckpt["model.paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.up_proj.weight"]
+    ckpt["model.some_new_head.weight"] = torch.zeros(2)
+    save_file(ckpt, str(tmp_path / "m.safetensors"))
+    with pytest.raises(ValueError, match=r"model\.init_allow=\[missing,unexpected\] loads what matches"):
+        init_from_pi05(ACoTPolicy(cfg), tmp_path / "m.safetensors")
+    save_file(lerobot_pi05_state(tiny_config("ear", action_dim=7)), str(tmp_path / "wide.safetensors"))
+    with pytest.raises(ValueError, match=r"model\.init_allow=\[shape_mismatch\] loads"):
+        init_from_pi05(ACoTPolicy(cfg), tmp_path / "wide.safetensors")
 
 
 def test_init_from_pi05_reports_shape_mismatch(tmp_path):
@@ -223,12 +252,25 @@ def test_init_from_pi05_reports_shape_mismatch(tmp_path):
     policy = ACoTPolicy(cfg)
     with pytest.raises(ValueError, match="action_dim"):
         init_from_pi05(policy, tmp_path / "m.safetensors")
-    report = init_from_pi05(policy, tmp_path / "m.safetensors", allow_mismatched=True)
+    with pytest.raises(ValueError, match="shape_mismatch"):
+        init_from_pi05(policy, tmp_path / "m.safetensors", allow=("missing", "unexpected"))
+    before = policy.action_head.in_proj.weight.clone()
+    report = init_from_pi05(policy, tmp_path / "m.safetensors", allow=("shape_mismatch",))
     assert {m[0] for m in report.mismatched} == {
         f"{head}.{proj}.{kind}"
         for head in ("action_head", "ear.head")
         for proj, kind in (("in_proj", "weight"), ("out_proj", "weight"), ("out_proj", "bias"))
     }
+    assert torch.equal(policy.action_head.in_proj.weight, before)  # a mismatched parameter keeps its init
+    summary = report.as_dict()
+    json.dumps(summary)  # JSON-ready, as recorded with a run
+    assert set(summary) == {"counts", "loaded", "missing", "unexpected", "mismatched", "new", "ignored"}
+    assert summary["counts"] == {
+        name: len(getattr(report, name))
+        for name in ("loaded", "missing", "unexpected", "mismatched", "new", "ignored")
+    }
+    assert summary["counts"]["mismatched"] == 6 and summary["counts"]["loaded"] == len(report.loaded) > 0
+    assert summary["loaded"] == report.loaded
 
 
 def test_init_from_pi05_missing_file_is_clear(tmp_path):

@@ -11,7 +11,7 @@ import torch
 from acot.data.normalize import Normalizer
 from acot.data.spec import ActionSpace, DatasetSpec
 from acot.eval.policy_runner import PolicyRunner
-from acot.model.config import AuxConfig
+from acot.model.config import ConditioningConfig
 from acot.model.policy import ACoTPolicy
 from acot.model.presets import tiny
 from acot.serve.safety import SafetyConfig
@@ -23,12 +23,15 @@ FRONT, WRIST, STATE = "observation.images.front", "observation.images.wrist", "o
 OPENPI_ALIASES = {"observation/image": FRONT, "observation/wrist_image": WRIST, "observation/state": STATE}
 
 
-def make_runner(safety: SafetyConfig | None = None, aux: AuxConfig | None = None) -> PolicyRunner:
-    """`aux`: a policy with an environment-state head, whose statistics are mean 1, 2, 3... and std 10."""
+def make_runner(
+    safety: SafetyConfig | None = None, conditioning: ConditioningConfig | None = None
+) -> PolicyRunner:
+    """`conditioning`: a policy with an environment-state head, whose statistics are mean 1, 2, 3... and
+    std 10."""
     torch.manual_seed(0)
     cfg = dataclasses.replace(tiny(), state_mode="discrete", max_token_len=64)
-    if aux is not None:
-        cfg = dataclasses.replace(cfg, aux=aux)
+    if conditioning is not None:
+        cfg = dataclasses.replace(cfg, conditioning=conditioning)
     space = ActionSpace(dim=ACTION_DIM, low=(-1,) * ACTION_DIM, high=(1,) * ACTION_DIM, gripper_index=3)
     spec = DatasetSpec("test", action_space=space, use_state=True)
     # Wide action statistics: an untrained flow model's samples land far outside [-1, 1], so clamps fire.
@@ -37,8 +40,9 @@ def make_runner(safety: SafetyConfig | None = None, aux: AuxConfig | None = None
         "actions": {"mean": np.zeros(ACTION_DIM), "std": np.full(ACTION_DIM, 3.0)},
         "coarse_actions": {"mean": np.zeros(ACTION_DIM), "std": np.full(ACTION_DIM, 3.0)},
     }
-    if aux is not None:
-        stats["env_state"] = {"mean": np.arange(1.0, aux.dim + 1), "std": np.full(aux.dim, 10.0)}
+    if conditioning is not None:
+        dim = conditioning.env_state_dim
+        stats["env_state"] = {"mean": np.arange(1.0, dim + 1), "std": np.full(dim, 10.0)}
     return PolicyRunner(
         ACoTPolicy(cfg), cfg, Normalizer.from_stats(stats), spec, safety=safety, action_steps=2, ear_steps=2
     )

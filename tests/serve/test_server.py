@@ -10,7 +10,7 @@ import pytest
 from websockets.exceptions import ConnectionClosedError
 from websockets.sync.client import connect
 
-from acot.model.config import AuxConfig
+from acot.model.config import ConditioningConfig
 from acot.serve.protocol import packb, unpackb
 from acot.serve.server import PolicyServer, ServerConfig, apply_aliases
 from tests.serve.conftest import ACTION_DIM, FRONT, STATE, make_runner, observation
@@ -159,11 +159,11 @@ def test_config_errors(kwargs, problem):
         ServerConfig(**kwargs)
 
 
-def test_a_policy_with_an_aux_head_also_returns_its_estimate_unnormalised(server):
+def test_a_policy_with_an_env_state_head_also_returns_its_estimate_unnormalised(server):
     """`env_state` is the policy's reading of observation.environment_state, in the dataset's units."""
-    runner = make_runner(aux=AuxConfig(kind="env_state_guide", dim=3))
+    runner = make_runner(conditioning=ConditioningConfig(kind="object_state", env_state_dim=3))
     obs = observation(np.random.default_rng(0))
     reply = runner.infer(obs, seed=3)
     normalised = runner.model.sample_actions(runner._observation(runner._check(obs, 0)), 2, 2)["env_state"][0]
     np.testing.assert_allclose(reply["env_state"], normalised.numpy() * 10.0 + [1.0, 2.0, 3.0], rtol=1e-5)
-    assert "env_state" not in server.policy.infer(obs, seed=3)  # no aux head, no key
+    assert "env_state" not in server.policy.infer(obs, seed=3)  # no conditioning head, no key

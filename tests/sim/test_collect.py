@@ -7,7 +7,6 @@ import pytest
 
 from acot.data.raw_hdf5 import read_demo_file
 from acot.sim.collect import CollectConfig, EpisodeJob, collect, episode_jobs, run_episode
-from acot.sim.env import SimEnv
 from acot.sim.render import RenderProfile
 
 
@@ -27,8 +26,6 @@ from acot.sim.render import RenderProfile
         ({"miss_distance": (0.05, 0.02)}, "miss_distance"),
         ({"miss_distance": (0.0, 0.02)}, "miss_distance"),
         ({"miss_distance": (0.03,)}, r"give \[min, max\]"),
-        ({"misplace_fraction": -0.1}, "misplace_fraction=-0.1"),
-        ({"misplace_distance": (0.05, 0.3)}, "misplace_distance"),
     ],
 )
 def test_config_validation(kwargs, match):
@@ -66,43 +63,6 @@ def test_missed_grasps_are_drawn_by_seed_without_changing_the_episode_seeds():
     distance = np.linalg.norm(offsets[:, :2], axis=1)
     assert np.all((distance >= 0.02) & (distance <= 0.04)) and np.all(offsets[:, 2] == 0)
     assert np.ptp(np.arctan2(offsets[:, 1], offsets[:, 0])) > 5  # directions all around the object
-
-
-def test_misplacements_are_drawn_for_placing_tasks_only_and_never_with_a_miss():
-    kwargs = dict(tasks=("lift", "stack"), episodes_per_task=200, seed=3, miss_fraction=0.3)
-    missed = episode_jobs(CollectConfig(**kwargs))
-    both = episode_jobs(CollectConfig(**kwargs, misplace_fraction=0.5, misplace_distance=(0.03, 0.04)))
-    # The misses and the seeds are what they were: misplacements draw from a stream of their own.
-    assert [(j.seed, j.noise_seed, j.miss_offset) for j in both] == [
-        (j.seed, j.noise_seed, j.miss_offset) for j in missed
-    ]
-    assert all(j.misplace_offset is None for j in both if j.task == "lift")  # Lift places nothing
-    stack = [j for j in both if j.task == "stack"]
-    assert all(j.misplace_offset is None for j in stack if j.miss_offset is not None)
-    offsets = np.array([j.misplace_offset for j in stack if j.misplace_offset is not None])
-    unmissed = sum(j.miss_offset is None for j in stack)
-    assert 0.35 * unmissed <= len(offsets) <= 0.65 * unmissed
-    distance = np.linalg.norm(offsets[:, :2], axis=1)
-    assert np.all((distance >= 0.03) & (distance <= 0.04)) and np.all(offsets[:, 2] == 0)
-
-
-def test_misplaced_episode_records_the_correction(profile32):
-    job = EpisodeJob("stack", 0, seed=5, noise_seed=6, noise_scale=0.1)
-    with SimEnv("stack", profile32) as env:
-        plain = run_episode(env, job)
-        misplaced = run_episode(env, dataclasses.replace(job, misplace_offset=(0.035, 0.0, 0.0)))
-    assert plain.success and misplaced.success and misplaced.steps > plain.steps + 5
-    # The red cube was held ~3.5 cm beside the green one at stacking height (never so in the plain demo),
-    # and the recorded labels kept the gripper closed there.
-    offsets = misplaced.obs["object_offsets"].reshape(-1, 2, 3)
-    gap = offsets[:, 0] - offsets[:, 1]  # red minus green
-    beside = (np.abs(gap[:, 0] - 0.035) < 0.012) & (np.abs(gap[:, 2] - 0.055) < 0.012)
-    assert beside.sum() >= 3 and np.all(misplaced.actions[beside, 6] == 1.0)
-    plain_gap = plain.obs["object_offsets"].reshape(-1, 2, 3)
-    assert not np.any(
-        (np.abs(plain_gap[:, 0, 0] - plain_gap[:, 1, 0] - 0.035) < 0.012)
-        & (np.abs(plain_gap[:, 0, 2] - plain_gap[:, 1, 2] - 0.055) < 0.012)
-    )
 
 
 def test_missed_grasp_episode_shows_the_recovery(lift_env):

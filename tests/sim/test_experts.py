@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from acot.sim.env import SimEnv
-from acot.sim.experts import MissedGrasp, MissedPlace, make_expert, square_grasp_yaw, top_down, yaw_of
+from acot.sim.experts import MissedGrasp, make_expert, square_grasp_yaw, top_down, yaw_of
 
 
 def test_top_down_points_the_gripper_down():
@@ -113,41 +113,3 @@ def test_missed_grasp_hands_over_once_the_fingers_stop(profile32):
         assert 1 <= stages.count("squeeze") <= MissedGrasp.MAX_SQUEEZE + 1
         # The decoy aimed at the shifted cube: it closed beside the real one.
         assert lateral[stages.index("expert")] > 0.025
-
-
-def test_missed_place_sets_down_beside_the_target_then_corrects(profile32):
-    offset = np.array([0.0, -0.035, 0.0])
-    with SimEnv("stack", profile32, cameras=()) as env:
-        env.reset(2)
-        demo = MissedPlace(make_expert("stack"), make_expert("stack"), offset)
-        demo.reset(env)
-        stages, labels, info = [], [], {"success": False}
-        for _ in range(env.task.max_steps):
-            label, executed = demo.act(env)
-            if not stages or stages[-1] != demo.stage:
-                state = env.privileged_state()
-                handover = (state["cubeA_pos"] - state["cubeB_pos"], demo.expert.phase, label)
-            stages.append(demo.stage)
-            labels.append(label)
-            if demo.stage == "expert":
-                np.testing.assert_array_equal(executed, label)
-            _, _, done, info = env.step(executed)
-            if done:
-                break
-        assert [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s] == ["decoy", "expert"]
-        assert info["success"]
-    gap, phase, label = handover
-    # The decoy set the red cube down where it believed the green one was: at stacking height, ~3.5 cm
-    # beside it, still holding; the expert's first command there moves it back over the target.
-    assert phase == "lower" and label[6] == 1.0
-    np.testing.assert_allclose(gap[:2], offset[:2], atol=0.012)
-    assert 0.045 < gap[2] < 0.07
-    assert np.dot(label[:2], -gap[:2]) > 0
-    # The labels never opened the gripper while the decoy held the cube over the wrong spot.
-    first_close = next(i for i, a in enumerate(labels) if a[6] == 1.0)
-    assert all(a[6] == 1.0 for a in labels[first_close : stages.index("expert")])
-
-
-def test_missed_place_needs_a_task_that_places():
-    with pytest.raises(ValueError, match="places nothing"):
-        MissedPlace(make_expert("lift"), make_expert("lift"), np.zeros(3))

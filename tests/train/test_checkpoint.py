@@ -10,8 +10,8 @@ import torch
 from acot.model.policy import ACoTPolicy
 from acot.model.weights import load_policy, save_policy
 from acot.train.checkpoint import checkpoint_dirs, export_weights, latest_checkpoint
-from acot.train.evaluate import fixed_draw_loss
 from acot.train.loop import Dist, build_data, build_state, train
+from acot.train.validation import fixed_draw_loss
 
 
 @pytest.fixture(scope="module")

@@ -139,25 +139,29 @@ def test_collate_builds_observation_and_keyed_flow_draws(parts, spec):
     assert ((batch["time"] > 0) & (batch["time"] <= 1)).all()
     alone = D.flow_draws([40], 0, model, 3)  # a sample's draws depend on its key only
     torch.testing.assert_close(alone["noise"], batch["noise"][3:6])
-    assert "feed_noise" not in batch
+    assert "feed_noise" not in batch["extras"]
 
 
 def test_the_feed_noise_is_a_keyed_draw_that_leaves_the_flow_draws_unchanged():
-    """env_state_guide's feed noise comes with the flow draws, one [e] draw per observation keyed like them,
+    """object_state's feed noise comes with the flow draws, one [e] draw per observation keyed like them,
     so the train step draws nothing from the global RNG (exact resume; the same noise with 1 or 2 workers)."""
     guide = model_config_from_dict(
-        {**MODEL, "aux": {"kind": "env_state_guide", "dim": 3, "feed_source": "truth", "feed_noise": 0.4}}
+        {**MODEL, "conditioning": {"kind": "object_state", "env_state_dim": 3, "feed_noise": 0.4}}
     )
     plain = model_config_from_dict(MODEL)
     keys = [5, 17, 903]
     draws = D.flow_draws(keys, 0, guide, 2)
-    assert draws["feed_noise"].shape == (3, 3)
+    assert draws["extras"]["feed_noise"].shape == (3, 3)
     for name in ("noise", "coarse_noise", "time"):
         torch.testing.assert_close(draws[name], D.flow_draws(keys, 0, plain, 2)[name])
-    torch.testing.assert_close(D.flow_draws([17], 0, guide, 2)["feed_noise"], draws["feed_noise"][1:2])
-    assert not torch.allclose(D.flow_draws(keys, 1, guide, 2)["feed_noise"], draws["feed_noise"])  # seeded
-    quiet = model_config_from_dict({**MODEL, "aux": {"kind": "env_state_guide", "dim": 3}})
-    assert "feed_noise" not in D.flow_draws(keys, 0, quiet, 2)  # no noise configured: nothing drawn
+    torch.testing.assert_close(
+        D.flow_draws([17], 0, guide, 2)["extras"]["feed_noise"], draws["extras"]["feed_noise"][1:2]
+    )
+    assert not torch.allclose(  # seeded
+        D.flow_draws(keys, 1, guide, 2)["extras"]["feed_noise"], draws["extras"]["feed_noise"]
+    )
+    quiet = model_config_from_dict({**MODEL, "conditioning": {"kind": "object_state", "env_state_dim": 3}})
+    assert "feed_noise" not in D.flow_draws(keys, 0, quiet, 2)["extras"]  # no noise configured: nothing drawn
 
 
 def test_state_dropout_masks_a_keyed_fraction_of_state_tokens(parts, spec):
@@ -209,47 +213,3 @@ def test_camera_partners_share_the_task_not_the_episode(dataset):
     shares = [D.validation_batches(picks, 2, rank, 2) for rank in range(2)]
     covered = sorted(f for share in shares for batch in share for f, _ in batch)
     assert covered == sorted(picks.tolist())
-
-
-def test_first_frame_inputs_are_the_episode_start_in_both_paths(parts, spec):
-    """observation.images.front_first is the front camera at the episode's first frame, cached or decoded,
-    and goes through the same (keyed) augmentation as a stored camera."""
-    import dataclasses
-
-    root, model, table, cache, norm = parts
-    first_spec = dataclasses.replace(
-        spec, features=dataclasses.replace(spec.features, first_frame_cameras=("front",))
-    )
-    key, src = "observation.images.front_first", "observation.images.front"
-    assert first_spec.features.input_image_features == (*spec.features.image_features, key)
-    # what the frame cache must hold: a first-frame input reads its stored camera, an unknown key nothing
-    wrist = "observation.images.wrist"
-    assert first_spec.features.sources([key]) == (src,)
-    assert first_spec.features.sources([key, wrist, "observation.images.other"]) == (src, wrist)
-    assert spec.features.sources([key]) == ()  # without first_frame_cameras, the key is not derived
-    model3 = dataclasses.replace(model, image_keys=first_spec.features.input_image_features)
-    cached = D.ChunkDataset(root, first_spec, model3, norm, table, frame_cache=cache, augment=None, seed=0)
-    decoded = D.ChunkDataset(root, first_spec, model3, norm, table, frame_cache=None, augment=None, seed=0)
-    plain = D.ChunkDataset(root, spec, model, norm, table, frame_cache=cache, augment=None, seed=0)
-    for index, start in ((0, 0), (17, 0), (29, 0), (30, 30), (57, 30), (len(table) - 1, len(table) - 30)):
-        a, b = cached[(index, 5)], decoded[(index, 5)]
-        torch.testing.assert_close(a[key], b[key])
-        torch.testing.assert_close(a[key], plain[(start, 5)][src])
-        torch.testing.assert_close(a[src], plain[(index, 5)][src])  # the current frame is untouched
-    assert not torch.equal(cached[(17, 0)][key], cached[(17, 0)][src])  # the fixture's frames differ in time
-    batch = D.Collate(model3, 0, 1)([cached[(17, 0)], cached[(40, 1)]])
-    assert set(batch["obs"].images) == set(model3.image_keys) and batch["obs"].image_masks[key].all()
-
-
-def test_first_frame_cameras_must_name_cameras(spec):
-    import dataclasses
-
-    with pytest.raises(ValueError, match="first_frame_cameras"):
-        dataclasses.replace(spec.features, first_frame_cameras=("top",))
-    with pytest.raises(ValueError, match="first_frame_cameras"):
-        dataclasses.replace(spec.features, first_frame_cameras=("front", "front"))
-    with pytest.raises(ValueError, match="clash"):
-        dataclasses.replace(
-            spec.features, cameras={"a": "front", "b": "front_first"}, first_frame_cameras=("front",)
-        )
-    dataclasses.replace(spec.features, cameras={"a": "front", "b": "front_first"})  # fine without the inputs

@@ -82,13 +82,13 @@ def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path):
         f"report={tmp_path / 'metrics' / 'train.json'}",
         f"mlflow.tracking_uri={mlflow_server}",
         "mlflow.experiment=acot-test",
-        "+model.action_dim=7",
-        "+model.state_dim=8",
-        "+model.state_mode=continuous",
-        "+model.max_token_len=48",
-        "+model.aux.kind=none",  # sim's environment-state target: the tiny fixture dataset has none
-        "+benchmark.spec.chunk.action_horizon=6",
-        "+benchmark.spec.chunk.ref_horizon=4",
+        "model.action_dim=7",
+        "model.state_dim=8",
+        "model.state_mode=continuous",
+        "model.max_token_len=48",
+        "model.conditioning.kind=none",  # sim's environment-state conditioning: the tiny fixture dataset has none
+        "benchmark.spec.chunk.action_horizon=6",
+        "benchmark.spec.chunk.ref_horizon=4",
         "train.global_batch_size=4",
         "train.micro_batch_size=2",
         "train.log_every=1",
@@ -143,13 +143,19 @@ def test_acot_train_reports_user_errors_before_starting_ray(dataset, tmp_path, c
     root, stats = dataset
     assert acot(["train", f"stats={stats}", f"output={tmp_path}"]) == 2
     assert "missing `dataset=`" in capsys.readouterr().err
-    common = [f"dataset={root}", f"stats={stats}", f"output={tmp_path}", "model=tiny", "+model.aux.kind=none"]
+    common = [
+        f"dataset={root}",
+        f"stats={stats}",
+        f"output={tmp_path}",
+        "model=tiny",
+        "model.conditioning.kind=none",
+    ]
     assert acot(["train", *common, "train.global_batch_size=5", "ray.num_workers=2"]) == 2
     assert "not divisible by ray.num_workers=2" in capsys.readouterr().err
     assert acot(["train", *common, "mlflow.tracking_uri=sqlite:////nonexistent/x.db"]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert acot(["train", *common, "+train.stepz=3"]) == 2
     assert "Did you mean 'steps'" in capsys.readouterr().err
-    # sim trains with model.aux; this dataset has no environment state
+    # sim trains with model.conditioning; this dataset has no environment state
     assert acot(["train", *common[:-1]]) == 2
     assert "lacks: re-collect/convert" in capsys.readouterr().err

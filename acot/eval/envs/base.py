@@ -102,22 +102,6 @@ def to_features(raw: Mapping[str, np.ndarray], spec: DatasetSpec) -> Obs:
     return out
 
 
-class EpisodeStart:
-    """Adds the episode's first frame of `spec.features.first_frame_cameras` to every observation of the
-    episode (`observation.images.<camera>_first`), as the training data does."""
-
-    def __init__(self, spec: DatasetSpec):
-        self.sources = spec.features.first_frame_features  # derived key -> stored key
-        self.frames: Obs = {}
-
-    def reset(self, obs: Obs) -> Obs:
-        self.frames = {key: obs[src].copy() for key, src in self.sources.items()}
-        return self(obs)
-
-    def __call__(self, obs: Obs) -> Obs:
-        return {**obs, **self.frames} if self.frames else obs
-
-
 def first_camera(obs: Obs, spec: DatasetSpec) -> np.ndarray:
     """The frame videos show: the dataset's first camera, upright. [H, W, 3] uint8."""
     return obs[spec.features.image_features[0]]
@@ -132,7 +116,6 @@ class RawEvalEnv:
     def __init__(self, raw: Any, spec: DatasetSpec, max_steps: int, instruction: str = ""):
         self.raw, self.spec, self._max_steps = raw, spec, max_steps
         self._instruction, self._t = instruction, 0
-        self._start = EpisodeStart(spec)
 
     @property
     def instruction(self) -> str:
@@ -151,12 +134,12 @@ class RawEvalEnv:
         self._t = 0
         raw = self._call("reset", episode.seed, episode.index)
         self._instruction = self._call("instruction")
-        return self._start.reset(to_features(raw, self.spec))
+        return to_features(raw, self.spec)
 
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, dict[str, Any]]:
         raw, reward, done, info = self._call("step", np.asarray(action, np.float64))
         self._t += 1
-        obs = self._start(to_features(raw, self.spec))
+        obs = to_features(raw, self.spec)
         return obs, reward, bool(done) or self._t >= self._max_steps, info
 
     def is_success(self) -> bool:

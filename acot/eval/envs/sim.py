@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from acot.data.spec import DatasetSpec
-from acot.eval.envs.base import EpisodeSpec, EpisodeStart, Obs, to_features
+from acot.eval.envs.base import EpisodeSpec, Obs, to_features
 from acot.sim.render import RenderProfile
 from acot.sim.tasks import get_task
 
@@ -49,7 +49,6 @@ class SimEvalEnv:
         self.sim_env = SimEnv(task, render)  # the scripted expert reads privileged state through it
         self._max_steps = max_steps or self.sim_env.max_steps
         self._t = 0
-        self._start = EpisodeStart(spec)
 
     @property
     def instruction(self) -> str:
@@ -61,13 +60,13 @@ class SimEvalEnv:
 
     def reset(self, episode: EpisodeSpec) -> Obs:
         self._t = 0
-        return self._start.reset(to_features(self.sim_env.reset(episode.seed), self.spec))
+        return to_features(self.sim_env.reset(episode.seed), self.spec)
 
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, dict[str, Any]]:
         raw, reward, _, info = self.sim_env.step(action)
         self._t += 1
         done = bool(info["success"]) or self._t >= self._max_steps
-        return self._start(to_features(raw, self.spec)), reward, done, info
+        return to_features(raw, self.spec), reward, done, info
 
     def is_success(self) -> bool:
         return self.sim_env.is_success()

@@ -4,7 +4,7 @@ Open loop means: sample a chunk from the policy for a recorded observation and c
 future actions (no simulator). Reported over the valid (unpadded) steps and the dataset's own action dims:
 
     val/loss, val/action_flow, val/ear_flow   compute_loss with fixed per-sample noise and time
-    val/aux                                   the auxiliary target's error (model.aux), where there is one
+    val/aux                                   the conditioning's own loss (model.conditioning), where it has one
     val/action_mse                            MSE of sampled vs recorded actions, normalised space
     val/gripper_accuracy                      open/closed agreement of the gripper dim (discrete encodings)
     val/action_magnitude, val/target_magnitude mean |a| of sampled / recorded actions, raw units
@@ -18,11 +18,9 @@ future actions (no simulator). Reported over the valid (unpadded) steps and the 
                                               still follow the cameras through the EAR's sample at inference:
     val/ear_camera_reliance                   the same for the EAR's flow loss (with an EAR), which nothing
                                               hands the answer
-    val/keypoint_flatness                     with keypoint tokens (model.vision.keypoints): the mean entropy of
+    val/keypoint_flatness                     with keypoints (conditioning object_state): the mean entropy of
                                               the keypoints' softmax over their heatmaps on the held-out images,
-                                              relative to a flat one; ~1 means they do not follow anything (raw
-                                              heatmaps in 3 of 4 `sim` seeds: 0.99 / 0.94 / 1.00, the best one
-                                              0.75; standardized ones 0.30-0.69)
+                                              relative to a flat one; ~1 means they do not follow anything
 
 Every rank evaluates its share of the fixed validation frames; sums are all-reduced, so the numbers do not
 depend on the number of workers. Batches without ``partner_obs`` lend images within the batch (rolled by one).
@@ -40,7 +38,7 @@ from acot.data.spec import DatasetSpec
 from acot.model.observation import Observation
 from acot.model.policy import ACoTPolicy
 from acot.train.config import TrainConfig
-from acot.train.step import LOSS_KEYS
+from acot.train.step import LOSS_KEYS, batch_loss
 
 _KEYS = (
     *(
@@ -62,7 +60,7 @@ _KEYS = (
 
 
 @torch.no_grad()
-def evaluate(
+def validation_metrics(
     policy: ACoTPolicy,
     batches: list[dict],
     spec: DatasetSpec,
@@ -124,7 +122,7 @@ def evaluate(
     if s["samples"] == 0:
         return {}
     metrics = {f"val/{k}": s[k] / s["samples"] for k in ("loss", "action_flow", "ear_flow")}
-    if policy.aux is not None:
+    if policy.cfg.conditioning.extras:  # its loss is over the extras
         metrics["val/aux"] = s["aux"] / s["samples"]
     metrics["val/action_mse"] = s["se"] / max(s["steps"], 1)
     metrics["val/action_magnitude"] = s["mag"] / max(s["steps"], 1)
@@ -143,18 +141,7 @@ def evaluate(
 def fixed_draw_loss(policy: ACoTPolicy, batch: dict, obs: Observation | None = None) -> dict:
     """compute_loss on a collated batch with its own noise and flow time (deterministic), optionally with
     another observation, so two calls differ only by `obs`."""
-    return policy.compute_loss(
-        batch["obs"] if obs is None else obs,
-        batch["actions"],
-        batch["coarse_actions"],
-        1,
-        batch["action_is_pad"],
-        batch["coarse_is_pad"],
-        noise=batch["noise"],
-        coarse_noise=batch["coarse_noise"],
-        time=batch["time"],
-        env_state=batch.get("env_state"),
-    )
+    return batch_loss(policy, batch if obs is None else {**batch, "obs": obs}, 1)
 
 
 def _swap_cameras(obs: Observation, partner: Observation | None) -> Observation:

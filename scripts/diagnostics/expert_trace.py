@@ -1,23 +1,19 @@
 """Where does a sim policy go wrong? Closed-loop episodes with the scripted expert's answer at every state.
 
-    .venv/bin/python benchmarks/expert_trace.py --policy runs/sim/policy --task lift --episodes 20
+    .venv/bin/python scripts/diagnostics/expert_trace.py --policy runs/sim/policy --task lift --episodes 20
 
 Runs the policy closed loop through `acot rollout`'s own episode loop (`acot.eval.rollout.run_episode`: one
-chunk per `--replan` steps, the same per-chunk seeds, preprocessing through PolicyRunner), and at every visited state also asks the task's scripted expert what it
-would do (the expert is queried, never executed: DAgger's labelling without the aggregation). Per episode it
-reports success, length, the gripper-to-object offset (cm) when the policy first commands the gripper closed,
-the per-phase mean |policy - expert| of the position commands, and over all episodes the correlation of the
-policy's first yaw command with the expert's. A policy with an auxiliary head (`model.aux`) also reports
-its closed-loop estimate of the object's offset against the simulator's (per chunk, slot 0: the cube, cubeA
-or the can): the mean absolute error per axis over all chunks and over the chunks that start within
-`NEAR_CM` of the object. With `--output` the summary and the per-step traces are written as JSON.
+chunk per `--replan` steps, the same per-chunk seeds, preprocessing through PolicyRunner), and at every
+visited state also asks the task's scripted expert what it would do (the expert is queried, never executed:
+DAgger's labelling without the aggregation). Per episode it reports success, length, the gripper-to-object
+offset (cm) when the policy first commands the gripper closed, the per-phase mean |policy - expert| of the
+position commands, and over all episodes the correlation of the policy's first yaw command with the
+expert's. A policy that estimates the environment state (`model.conditioning.kind=object_state`) also
+reports its closed-loop estimate of the object's offset against the simulator's (per chunk, slot 0: the
+cube, cubeA or the can): the mean absolute error per axis over all chunks and over the chunks that start
+within `NEAR_CM` of the object. With `--output` the summary and the per-step traces are written as JSON.
 
-The 2026-12-15 reading on Lift (a 24/30 policy): every first close within 1.5 cm of the cube, failures
-included; first-yaw correlation -0.08 with the `align` expert, which turned to the cube's faces.
-The 2026-12-17 reading on Stack (the 5/30 policy of 30% missed-grasp demos, 6 episodes, 0 successes): every
-first close within ~1 cm of the red cube; then the carry (the expert's `lift` phase) has the largest policy -
-expert gap (0.4-0.8 action units against 0.1-0.25 in descend and grasp): the policy lifts 7-10 cm, commands ~0
-toward the green cube where the expert commands full speed, and wanders.
+Readings of this trace are in docs/experiments/sim-log.md.
 """
 
 from __future__ import annotations
@@ -30,7 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 

@@ -1,23 +1,25 @@
 """How well does a trained policy know where the objects are? Held-out error of its environment-state readout.
 
-    .venv/bin/python benchmarks/env_state_error.py --policy runs/sim/policy --dataset data/lerobot/sim \
-        [--benchmark sim] [--val-fraction 0.1] [--seed 0] [--by-distance 0,3,6,10,15,30] \
-        [--out metrics/env_state_error.json] [the benchmark overrides the run was trained with]
+    .venv/bin/python scripts/diagnostics/env_state_error.py --policy runs/sim/policy \
+        --dataset data/lerobot/sim [--benchmark sim] [--val-fraction 0.1] [--seed 0] \
+        [--by-distance 0,3,6,10,15,30] [--out metrics/env_state_error.json] \
+        [the benchmark overrides the run was trained with]
 
-For a policy trained with `model.aux.kind=env_state`, `env_state_guide` or `env_state_token` (acot/model/aux.py)
-on a dataset that has `observation.environment_state` (E; on `sim` each moved object's offset from the gripper, 3 numbers per
-object slot), runs every frame of the held-out episodes (the training run's split: pass its
-`train.data.val_fraction` and `train.seed`) through the prefix and the readout, un-normalises the prediction,
-and reports the RMSE per E dimension, per task, in the dataset's units x `--scale` (100: metres -> cm). Rows
-of a task whose slot is unused (E is 0 there in every frame, e.g. Lift's second object) are left out.
+For a policy trained with `model.conditioning.kind=object_state` (acot/model/conditioning.py) on a dataset
+that has `observation.environment_state` (E; on `sim` each moved object's offset from the gripper, 3 numbers
+per object slot), runs every frame of the held-out episodes (the training run's split: pass its
+`train.data.val_fraction` and `train.seed`) through the prefix and the state head, un-normalises the
+prediction, and reports the RMSE per E dimension, per task, in the dataset's units x `--scale` (100: metres
+-> cm). Rows of a task whose slot is unused (E is 0 there in every frame, e.g. Lift's second object) are left
+out.
 
 `--by-distance EDGES` (in the same units after `--scale`, e.g. cm) also bins every object slot's error by that
 object's distance from the gripper, the norm of its own offset (so for offset targets such as `sim`'s
-`object_offsets`, slots of `--slot-size` dimensions): on Stack the green cube's estimate is good with the
-gripper above it and several cm off during the carry, which a per-task RMSE averages away.
+`object_offsets`, slots of `--slot-size` dimensions), a dependence that a per-task RMSE averages away.
 
 This separates perception from control for the closed-loop numbers: the oracle row (E in the state) shows what
-a policy with exact positions does; this shows how far from exact the learned estimate is.
+a policy with exact positions does; this shows how far from exact the learned estimate is. Readings of it are
+in docs/experiments/sim-log.md.
 """
 
 from __future__ import annotations
@@ -27,14 +29,13 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from acot.data.normalize import Normalizer  # noqa: E402
-from acot.eval.policy_runner import check_first_frames  # noqa: E402
 from acot.model.weights import load_policy  # noqa: E402
 from acot.train import data as D  # noqa: E402
 from pipelines.cli import compose  # noqa: E402
@@ -43,7 +44,7 @@ from pipelines.common import dataset_spec  # noqa: E402
 
 def predict(policy, batch) -> torch.Tensor:  # -> [b, e] normalised
     prefix, cache = policy.encode_prefix(batch["obs"])
-    return policy.aux(prefix.estimate, cache, prefix.mask)
+    return policy.conditioning.state_head(cache, prefix.mask)
 
 
 def env_state_error(
@@ -68,9 +69,8 @@ def env_state_error(
         if slot_size < 1:
             raise ValueError(f"--slot-size must be >= 1, got {slot_size}")
     policy, model_cfg, stats = load_policy(policy_dir)
-    check_first_frames(model_cfg.image_keys, spec)
-    if policy.aux is None:
-        raise ValueError(f"{policy_dir} has no environment-state readout (model.aux.kind=none)")
+    if model_cfg.conditioning.kind == "none":
+        raise ValueError(f"{policy_dir} has no environment-state readout (model.conditioning.kind=none)")
     policy.eval()
     table = D.EpisodeTable.load(dataset)
     if table.env_state is None:

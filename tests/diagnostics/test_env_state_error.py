@@ -1,4 +1,4 @@
-"""benchmarks/env_state_error.py: per-task, per-dimension held-out error of a trained policy's state readout."""
+"""scripts/diagnostics/env_state_error.py: per-task, per-dimension held-out error of a trained policy's state readout."""
 
 from __future__ import annotations
 
@@ -13,14 +13,14 @@ import torch
 from acot.configs import from_dict
 from acot.data.spec import DatasetSpec
 from acot.data.stats import compute_stats, lerobot_episode_source, load_stats, save_stats
-from acot.model.config import AuxConfig, model_config_from_dict
+from acot.model.config import ConditioningConfig, model_config_from_dict
 from acot.model.weights import load_policy, save_policy
 from acot.train import data as D
 from tests.data.lerobot_fixtures import make_lerobot_dataset
 from tests.train.conftest import MODEL, SPEC
 
 module_spec = importlib.util.spec_from_file_location(
-    "env_state_error", Path(__file__).resolve().parents[1] / "benchmarks" / "env_state_error.py"
+    "env_state_error", Path(__file__).resolve().parents[2] / "scripts" / "diagnostics" / "env_state_error.py"
 )
 env_state_error = importlib.util.module_from_spec(module_spec)
 module_spec.loader.exec_module(env_state_error)
@@ -34,7 +34,9 @@ def test_rmse_per_task_and_dimension_matches_a_direct_computation(tmp_path, monk
     root = make_lerobot_dataset(tmp_path / "data", spec, num_episodes=4, length=12)
     save_stats(compute_stats(lerobot_episode_source(root, spec.chunk)), tmp_path / "stats.json")
     stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
-    cfg = dataclasses.replace(model_config_from_dict(MODEL), aux=AuxConfig(kind="env_state_token", dim=3))
+    cfg = dataclasses.replace(
+        model_config_from_dict(MODEL), conditioning=ConditioningConfig(kind="object_state", env_state_dim=3)
+    )
     from acot.model.policy import ACoTPolicy
 
     save_policy(tmp_path / "policy", ACoTPolicy(cfg), cfg, stats)
@@ -42,14 +44,18 @@ def test_rmse_per_task_and_dimension_matches_a_direct_computation(tmp_path, monk
         tmp_path / "policy", root, spec, val_fraction=0.5, seed=0, batch=5
     )
 
-    # The reference: every held-out frame alone through the VLM's estimator, un-normalised, in cm.
+    # The reference: every held-out frame alone through sample_actions' estimate, un-normalised, in cm.
     policy, _, _ = load_policy(tmp_path / "policy")
+    policy.eval()
     table = D.EpisodeTable.load(root)
     frames = np.flatnonzero(np.isin(table.episode_index, result["episodes"]))
     norm = env_state_error.Normalizer.from_stats(stats)
     data = D.ChunkDataset(root, spec, cfg, norm, table, frame_cache=None, augment=None, seed=0)
     with torch.no_grad():
-        est = [policy.vlm(D.Collate(cfg, 0, 1)([data[(int(f), 0)]])["obs"]).estimate[0] for f in frames]
+        est = [
+            policy.sample_actions(D.Collate(cfg, 0, 1)([data[(int(f), 0)]])["obs"])["env_state"][0]
+            for f in frames
+        ]
     error = (norm.unnormalize("env_state", torch.stack(est)).numpy() - table.env_state[frames]) * 100
     assert len(result["episodes"]) == 2 and sum(t["frames"] for t in result["per_task"].values()) == len(
         frames
@@ -89,5 +95,5 @@ def test_rmse_per_task_and_dimension_matches_a_direct_computation(tmp_path, monk
 
     plain = model_config_from_dict(MODEL)
     save_policy(tmp_path / "plain", ACoTPolicy(plain), plain, stats)
-    with pytest.raises(ValueError, match="model.aux.kind=none"):
+    with pytest.raises(ValueError, match=r"model\.conditioning\.kind=none"):
         env_state_error.env_state_error(tmp_path / "plain", root, spec, val_fraction=0.5, seed=0)

@@ -1,4 +1,4 @@
-"""benchmarks/vision_probe.py: its yaw error wraps like a square, and it runs end to end on a tiny demo file."""
+"""scripts/diagnostics/vision_probe.py: its yaw error wraps like a square, and it runs end to end on a tiny demo file."""
 
 import argparse
 import importlib.util
@@ -10,7 +10,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 spec = importlib.util.spec_from_file_location(
-    "vision_probe", Path(__file__).resolve().parents[1] / "benchmarks" / "vision_probe.py"
+    "vision_probe", Path(__file__).resolve().parents[2] / "scripts" / "diagnostics" / "vision_probe.py"
 )
 vision_probe = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(vision_probe)
@@ -49,5 +49,6 @@ def test_probe_runs_on_a_tiny_demo_file(tmp_path):
     assert train[0]["agentview_image"].shape == (12, 3, 64, 64) and train[1].shape == (12, 6)
     assert val[2].sum() == vision_probe.FIRST_FRAMES
     args = argparse.Namespace(seed=0, lr=1e-3, steps=2, eval_every=1, batch_size=4)
-    rows = vision_probe.probe("conv", train, val, args)
+    rows = vision_probe.probe(train, val, args)
     assert [r["step"] for r in rows] == [1, 2] and np.isfinite(rows[-1]["yaw_turn_err_deg"])
+    assert {r["stem"] for r in rows} == {"patch"}

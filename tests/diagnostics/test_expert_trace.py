@@ -1,4 +1,4 @@
-"""benchmarks/expert_trace.py: the per-episode summary, and a short closed-loop trace of a tiny policy on Lift."""
+"""scripts/diagnostics/expert_trace.py: the per-episode summary, and a short closed-loop trace of a tiny policy on Lift."""
 
 import dataclasses
 import importlib.util
@@ -9,13 +9,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from acot.model.config import AuxConfig
+from acot.model.config import ConditioningConfig
 from acot.model.policy import ACoTPolicy
 from acot.model.presets import tiny
 from acot.model.weights import save_policy
 
 spec = importlib.util.spec_from_file_location(
-    "expert_trace", Path(__file__).resolve().parents[1] / "benchmarks" / "expert_trace.py"
+    "expert_trace", Path(__file__).resolve().parents[2] / "scripts" / "diagnostics" / "expert_trace.py"
 )
 expert_trace = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(expert_trace)
@@ -52,7 +52,7 @@ def test_estimate_errors_over_chunk_starts_and_near_the_object():
     row = expert_trace.summarize(steps, success=False)
     assert row["estimate_error_cm"] == [0.5, 1.5, 0.0]
     assert row["estimate_error_near_cm"] == [0.0, 3.0, 0.0]
-    assert "estimate_error_cm" not in expert_trace.summarize(steps[1:2], success=False)  # no aux head
+    assert "estimate_error_cm" not in expert_trace.summarize(steps[1:2], success=False)  # no estimate
 
 
 def test_trace_of_a_tiny_policy_on_lift(tmp_path, monkeypatch, capsys):
@@ -63,7 +63,7 @@ def test_trace_of_a_tiny_policy_on_lift(tmp_path, monkeypatch, capsys):
         state_dim=9,
         action_horizon=10,
         ref_horizon=15,
-        aux=AuxConfig(kind="env_state_guide", dim=6),
+        conditioning=ConditioningConfig(kind="object_state", env_state_dim=6),
     )
     unit = lambda d: {"mean": [0.0] * d, "std": [1.0] * d}  # noqa: E731
     stats = {"state": unit(9), "actions": unit(7), "coarse_actions": unit(7), "env_state": unit(6)}

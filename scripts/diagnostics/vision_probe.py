@@ -1,9 +1,9 @@
 """Can a vision tower see what a Lift policy needs? A supervised probe on the raw demos' two cameras.
 
-    .venv/bin/python benchmarks/vision_probe.py --demos data/raw/sim_lift/lift.hdf5 --stems patch conv
+    .venv/bin/python scripts/diagnostics/vision_probe.py --demos data/raw/sim_lift/lift.hdf5
 
-Trains a fresh `small` SigLIP tower per camera (the preset's shape; `--stems` picks the stems to compare) with
-an attention-pooling readout to regress, from the front and wrist images of each frame, what the Lift expert
+Trains a fresh `small` SigLIP tower per camera (the preset's shape, with SigLIP's patch stem) with an
+attention-pooling readout to regress, from the front and wrist images of each frame, what the Lift expert
 acts on: the gripper-to-cube offset in x and y, the yaw turn that would align the fingers with the cube's
 faces (as sin / cos of 4x the turn, since a square repeats every 90 degrees), and the cube's x and y. Frames
 of the last `--val-episodes` demos are held out. Reported per evaluation: RMSE of the offsets in cm, and the
@@ -12,20 +12,19 @@ episode (where the turn is still ahead), next to the mean |turn| that predicting
 
 This isolates perception from control: if a tower learns a quantity here in a few hundred supervised steps
 but the policy does not act on it after thousands, the action loss is the slow path; if it does not learn it
-here either, the policy cannot be expected to (the 2026-12-15 reading: offsets within ~0.4-0.8 cm, the yaw
-turn no better than zero for the patch stem and about halved for the conv stem). Prints and writes JSON.
+here either, the policy cannot be expected to. Prints and writes JSON. Readings of this probe are in
+docs/experiments/sim-log.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
@@ -72,9 +71,9 @@ def load_frames(path: Path, episodes: list[str]) -> tuple[dict[str, Tensor], Ten
 class Probe(nn.Module):
     """One tower per camera -> one learned query attending over both cameras' tokens -> MLP -> 6 targets."""
 
-    def __init__(self, stem: str, image_size: int):
+    def __init__(self, image_size: int):
         super().__init__()
-        vision = dataclasses.replace(get_preset("small").vision, stem=stem)
+        vision = get_preset("small").vision
         self.towers = nn.ModuleList(SigLIP(vision, image_size) for _ in CAMERAS)
         self.query = nn.Parameter(torch.randn(1, 1, vision.width) * 0.02)
         self.pool = nn.MultiheadAttention(vision.width, 4, batch_first=True)
@@ -100,11 +99,11 @@ def errors(pred: Tensor, target: Tensor, first: Tensor) -> dict[str, float]:
     }
 
 
-def probe(stem: str, train: tuple, val: tuple, args: argparse.Namespace) -> list[dict]:
+def probe(train: tuple, val: tuple, args: argparse.Namespace) -> list[dict]:
     torch.manual_seed(args.seed)
     (train_images, train_y, _), (val_images, val_y, val_first) = train, val
     mean, std = train_y.mean(0), train_y.std(0).clamp(min=1e-6)
-    model = Probe(stem, train_images[CAMERAS[0]].shape[-1])
+    model = Probe(train_images[CAMERAS[0]].shape[-1])
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, betas=(0.9, 0.95))
     gen = torch.Generator().manual_seed(args.seed)
     rows, start = [], time.perf_counter()
@@ -117,7 +116,8 @@ def probe(stem: str, train: tuple, val: tuple, args: argparse.Namespace) -> list
         if step % args.eval_every == 0 or step == args.steps:
             with torch.no_grad():
                 pred = model([val_images[c] for c in CAMERAS]) * std + mean
-            row = {"stem": stem, "step": step, "seconds": round(time.perf_counter() - start, 1)}
+            # "stem": the tower's (SigLIP's patch stem), the key earlier outputs compared stems by
+            row = {"stem": "patch", "step": step, "seconds": round(time.perf_counter() - start, 1)}
             row.update(errors(pred, val_y, val_first))
             print(json.dumps(row), flush=True)
             rows.append(row)
@@ -127,7 +127,6 @@ def probe(stem: str, train: tuple, val: tuple, args: argparse.Namespace) -> list
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--demos", type=Path, required=True, help="a Lift demo file (acot collect output)")
-    parser.add_argument("--stems", nargs="+", default=["patch", "conv"], choices=["patch", "conv"])
     parser.add_argument("--val-episodes", type=int, default=10)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=250)
@@ -148,7 +147,7 @@ def main() -> None:
         raise SystemExit(f"--val-episodes must be in [1, {len(names) - 1}] for {len(names)} demos")
     train = load_frames(args.demos, names[: -args.val_episodes])
     val = load_frames(args.demos, names[-args.val_episodes :])
-    rows = [row for stem in args.stems for row in probe(stem, train, val, args)]
+    rows = probe(train, val, args)
     if args.output is not None:
         args.output.write_text(json.dumps({"demos": str(args.demos), "rows": rows}, indent=2))
 
