@@ -1,130 +1,208 @@
-# The pipeline: collect -> convert -> validate (QA gate) -> stats. `scripts/repro` runs it (dvc repro).
-# Each stage is a thin `acot <command>`; outputs are written atomically, so an interrupted stage leaves nothing
-# that DVC could mistake for a result. Paths are per benchmark, so benchmarks do not overwrite each other.
+# The experiment as one DAG, per benchmark of params.yaml's `benchmarks` (stages collect@<b>, ...):
+# collect -> convert -> validate (QA gate) -> stats -> train -> rollout (+ the expert / random reference rows)
+# -> report. `scripts/repro` runs it (dvc repro). Each stage is a thin `acot <command>`; outputs are written
+# atomically, so an interrupted stage leaves nothing that DVC could mistake for a result, and paths are per
+# benchmark, so benchmarks never overwrite each other. MLflow: one experiment per benchmark, the stages as
+# child runs of the pipeline's run (mlflow.parent=dvc).
 stages:
   collect:
-    cmd: >-
-      acot collect benchmark=${benchmark} collect.episodes_per_task=${collect.episodes_per_task}
-      collect.seed=${collect.seed} collect.grasp_yaw=${collect.grasp_yaw} collect.miss_fraction=${collect.miss_fraction}
-      collect.workers=${collect.workers}
-      output=data/raw/${benchmark} report=metrics/collect.json
-    deps:
-      - acot/sim
-      - acot/data/raw_hdf5.py
-      - pipelines/collect.py
-      - configs/benchmark
-    params:
-      - benchmark
-      - collect
-    outs:
-      - data/raw/${benchmark}
-    metrics:
-      - metrics/collect.json:
-          cache: false
+    foreach: ${benchmarks}
+    do:
+      cmd: >-
+        acot collect benchmark=${key} collect.episodes_per_task=${collect.episodes_per_task}
+        collect.seed=${collect.seed} collect.grasp_yaw=${collect.grasp_yaw}
+        collect.miss_fraction=${collect.miss_fraction} collect.workers=${collect.workers}
+        output=data/raw/${key} report=metrics/${key}/collect.json
+      deps:
+        - acot/sim
+        - acot/data/raw_hdf5.py
+        - pipelines/collect.py
+        - configs/benchmark
+      params:
+        - collect
+      outs:
+        - data/raw/${key}
+      metrics:
+        - metrics/${key}/collect.json:
+            cache: false
 
   convert:
-    cmd: >-
-      acot convert benchmark=${benchmark} convert.workers=${convert.workers}
-      input=data/raw/${benchmark} output=data/lerobot/${benchmark} report=metrics/convert.json
-    deps:
-      - data/raw/${benchmark}
-      - acot/data/convert.py
-      - acot/data/raw_hdf5.py
-      - acot/data/spec.py
-      - pipelines/convert.py
-      - configs/benchmark
-    params:
-      - benchmark
-      - convert
-    outs:
-      - data/lerobot/${benchmark}
-    metrics:
-      - metrics/convert.json:
-          cache: false
+    foreach: ${benchmarks}
+    do:
+      cmd: >-
+        acot convert benchmark=${key} convert.workers=${convert.workers}
+        input=data/raw/${key} output=data/lerobot/${key} report=metrics/${key}/convert.json
+      deps:
+        - data/raw/${key}
+        - acot/data/convert.py
+        - acot/data/raw_hdf5.py
+        - acot/data/spec.py
+        - pipelines/convert.py
+        - configs/benchmark
+      params:
+        - convert
+      outs:
+        - data/lerobot/${key}
+      metrics:
+        - metrics/${key}/convert.json:
+            cache: false
 
   validate:
-    cmd: >-
-      acot validate benchmark=${benchmark} dataset=data/lerobot/${benchmark}
-      report=reports/qa/${benchmark}/qa.json
-    deps:
-      - data/lerobot/${benchmark}
-      - acot/data/qa.py
-      - acot/data/qa_visual.py
-      - acot/data/spec.py
-      - pipelines/validate.py
-      - configs/benchmark
-    params:
-      - benchmark
-    outs:
-      - reports/qa/${benchmark}
+    foreach: ${benchmarks}
+    do:
+      cmd: >-
+        acot validate benchmark=${key} dataset=data/lerobot/${key} report=reports/qa/${key}/qa.json
+      deps:
+        - data/lerobot/${key}
+        - acot/data/qa.py
+        - acot/data/qa_checks.py
+        - acot/data/qa_visual.py
+        - acot/data/spec.py
+        - pipelines/validate.py
+        - configs/benchmark
+      outs:
+        - reports/qa/${key}
 
   stats:
-    cmd: >-
-      acot stats benchmark=${benchmark} dataset=data/lerobot/${benchmark}
-      output=data/stats/${benchmark}.json
-    deps:
-      - data/lerobot/${benchmark}
-      - reports/qa/${benchmark}  # the QA gate: stats only run on a dataset that passed validate
-      - acot/data/stats.py
-      - acot/data/chunks.py
-      - pipelines/stats.py
-      - configs/benchmark
-    params:
-      - benchmark
-    outs:
-      - data/stats/${benchmark}.json
+    foreach: ${benchmarks}
+    do:
+      cmd: >-
+        acot stats benchmark=${key} dataset=data/lerobot/${key} output=data/stats/${key}.json
+      deps:
+        - data/lerobot/${key}
+        - reports/qa/${key}  # the QA gate: stats only run on a dataset that passed validate
+        - acot/data/stats.py
+        - acot/data/chunks.py
+        - pipelines/stats.py
+        - configs/benchmark
+      outs:
+        - data/stats/${key}.json
 
   train:
-    # Resumes from runs/<benchmark>/checkpoints when they exist (same config); refuses a changed config there.
-    cmd: >-
-      acot train benchmark=${benchmark} recipe=${recipe} dataset=data/lerobot/${benchmark}
-      stats=data/stats/${benchmark}.json output=runs/${benchmark} report=metrics/train.json
-      train.seed=${train.seed} ray.num_workers=${ray.num_workers}
-    deps:
-      - data/lerobot/${benchmark}
-      - data/stats/${benchmark}.json
-      - acot/model
-      - acot/train
-      - acot/data/chunks.py
-      - acot/data/normalize.py
-      - acot/data/lerobot_files.py
-      - pipelines/train.py
-      - pipelines/common.py  # model_config: the benchmark's data-facing fields under the recipe's model
-      - pipelines/schema.py
-      - configs/recipe
-      - configs/model
-      - configs/benchmark
-    params:
-      - recipe
-      - train
-      - ray
-    outs:
-      - runs/${benchmark}/policy
-    metrics:
-      - metrics/train.json:
-          cache: false
+    # Resumes from runs/<benchmark>/checkpoints when they exist (same config); a changed config (an edited
+    # param, a DVC experiment) trains afresh in that directory (train.checkpoint.on_mismatch=restart).
+    foreach: ${benchmarks}
+    do:
+      cmd: >-
+        acot train benchmark=${key} recipe=${item.recipe} @params.yaml:train,model,ray
+        dataset=data/lerobot/${key} stats=data/stats/${key}.json output=runs/${key}
+        report=metrics/${key}/train.json train.checkpoint.on_mismatch=restart mlflow.parent=dvc
+      deps:
+        - data/lerobot/${key}
+        - data/stats/${key}.json
+        - acot/model
+        - acot/train
+        - acot/data/chunks.py
+        - acot/data/normalize.py
+        - acot/data/lerobot_files.py
+        - pipelines/train.py
+        - pipelines/common.py
+        - pipelines/schema.py
+        - pipelines/tracking.py
+        - configs/recipe
+        - configs/model
+        - configs/benchmark
+      params:
+        - benchmarks
+        - train
+        - model
+        - ray
+      outs:
+        - runs/${key}/policy
+      metrics:
+        - metrics/${key}/train.json:
+            cache: false
 
   rollout:
     # Closed-loop evaluation of the trained policy on the benchmark's suite (Ray env workers). The rollout
     # directory persists: an interrupted run resumes from its episode log (one log per distinct evaluation).
-    cmd: >-
-      acot rollout benchmark=${benchmark} policy=runs/${benchmark}/policy output=metrics/rollout.json
-      rollout.episodes=${rollout.episodes} rollout.workers=${rollout.workers}
-      rollout.dir=reports/rollout/${benchmark}
-    deps:
-      - runs/${benchmark}/policy
-      - acot/eval
-      - acot/serve/safety.py
-      - acot/sim
-      - pipelines/rollout.py
-      - configs/rollout
-      - configs/serve
-      - configs/benchmark
-    params:
-      - rollout
-    outs:
-      - reports/rollout/${benchmark}:
-          persist: true
-    metrics:
-      - metrics/rollout.json:
-          cache: false
+    foreach: ${benchmarks}
+    do:
+      cmd: >-
+        acot rollout benchmark=${key} policy=runs/${key}/policy output=metrics/${key}/rollout.json
+        rollout.episodes=${rollout.episodes} rollout.workers=${rollout.workers}
+        rollout.dir=reports/rollout/${key}/policy mlflow.parent=dvc
+      deps:
+        - runs/${key}/policy
+        - acot/eval
+        - acot/serve/safety.py
+        - acot/sim
+        - pipelines/rollout.py
+        - configs/rollout
+        - configs/serve
+        - configs/benchmark
+      params:
+        - rollout.episodes
+        - rollout.workers
+      outs:
+        - reports/rollout/${key}/policy:
+            persist: true
+      metrics:
+        - metrics/${key}/rollout.json:
+            cache: false
+
+  reference:
+    # The reference rows of the report: the scripted expert and random actions, on the same suite and seeds.
+    foreach: ${benchmarks}
+    do:
+      cmd:
+        - >-
+          acot rollout benchmark=${key} rollout.method=expert output=metrics/${key}/rollout_expert.json
+          rollout.episodes=${rollout.reference_episodes} rollout.workers=${rollout.workers}
+          rollout.dir=reports/rollout/${key}/expert rollout.videos_per_task=0 mlflow.parent=dvc
+        - >-
+          acot rollout benchmark=${key} rollout.method=random output=metrics/${key}/rollout_random.json
+          rollout.episodes=${rollout.reference_episodes} rollout.workers=${rollout.workers}
+          rollout.dir=reports/rollout/${key}/random rollout.videos_per_task=0 mlflow.parent=dvc
+      deps:
+        - acot/eval
+        - acot/sim
+        - pipelines/rollout.py
+        - configs/rollout
+        - configs/benchmark
+      params:
+        - rollout.reference_episodes
+        - rollout.workers
+      outs:
+        - reports/rollout/${key}/expert:
+            persist: true
+        - reports/rollout/${key}/random:
+            persist: true
+      metrics:
+        - metrics/${key}/rollout_expert.json:
+            cache: false
+        - metrics/${key}/rollout_random.json:
+            cache: false
+
+  report:
+    foreach: ${benchmarks}
+    do:
+      cmd: acot report benchmark=${key} recipe=${item.recipe} output=reports/${key}
+      deps:
+        - metrics/${key}/collect.json
+        - metrics/${key}/convert.json
+        - reports/qa/${key}
+        - runs/${key}/policy
+        - metrics/${key}/train.json
+        - metrics/${key}/rollout.json
+        - metrics/${key}/rollout_expert.json
+        - metrics/${key}/rollout_random.json
+        - pipelines/report.py
+      outs:
+        - reports/${key}:
+            cache: false
+      metrics:
+        - metrics/${key}/summary.json:
+            cache: false
+      plots:
+        - metrics/${key}/train_curve.csv:
+            cache: false
+            x: step
+            y: loss
+            title: training loss
+        - metrics/${key}/success.csv:
+            cache: false
+            x: task
+            y: success_rate
+            template: bar_horizontal
+            title: success per task

@@ -1,8 +1,11 @@
 # Knobs of the DVC pipeline (`dvc repro` reads this file as it is; each stage passes these to `acot` as Hydra
 # overrides, so `dvc exp run -S train.seed=1` works). What the training does is the recipe's
 # (configs/recipe/<recipe>.yaml); defaults of everything else: configs/.
-benchmark: sim
-recipe: sim
+# benchmarks: every entry is a chain of stages of the one DAG (collect@<b>, ..., report@<b>), its outputs
+# under data/*/<b>, runs/<b>, metrics/<b>, reports/<b>: add a simulated benchmark with one entry here.
+benchmarks:
+  sim:
+    recipe: sim
 collect:
   episodes_per_task: 50
   seed: 0
@@ -11,10 +14,19 @@ collect:
   workers: 2
 convert:
   workers: 2
+# train / model / ray: passed to `acot train` as overrides (@params.yaml:train,ray,model); null leaves keep the
+# recipe's value, so `dvc exp run -S train.steps=600 -S model.variant=iar` changes just those
 train:
   seed: 0
+  steps: null
+  global_batch_size: null
+  optim:
+    lr: null
+model:
+  variant: null
 ray:
   num_workers: 2
 rollout:
   episodes: 30
+  reference_episodes: 10   # trials per task of the expert and random reference rows
   workers: 2

@@ -23,6 +23,8 @@ dataset: null   # validate / stats / openloop: LeRobot dataset root
 report: null    # validate: JSON report path (a PNG report is written next to it)
 policy: null    # rollout / serve / openloop: a policy directory written by `acot train` (<run>/policy)
 repo_id: local/${benchmark.name}
+filter: null    # runs: an MLflow search filter, e.g. "params.model.variant = 'iar'"
+sort: null      # runs: an MLflow order_by clause, e.g. "metrics.loss ASC"
 
 collect:
   episodes_per_task: 50
@@ -48,6 +50,23 @@ validate:
 stats:
   bins: 4096
   max_exact: 65536
+
+# `acot report`: where the stages of a benchmark wrote (the DVC pipeline's layout, dvc.yaml)
+reporting:
+  metrics_dir: metrics/${benchmark.name}
+  collect: metrics/${benchmark.name}/collect.json
+  convert: metrics/${benchmark.name}/convert.json
+  qa: reports/qa/${benchmark.name}/qa.json
+  run: runs/${benchmark.name}
+  rollout: metrics/${benchmark.name}/rollout.json
+  references:
+    expert: metrics/${benchmark.name}/rollout_expert.json
+    random: metrics/${benchmark.name}/rollout_random.json
+  videos: reports/rollout/${benchmark.name}/policy/videos
+
+runs:                   # `acot runs`: which runs of the benchmark's experiment are compared
+  stage: train          # train | rollout | openloop | pipeline
+  max_results: 100
 
 # Open-loop evaluation on held-out episodes (`acot openloop`). Schema: acot.eval.openloop.OpenLoopConfig.
 # val_fraction / split_seed must equal the training run's train.data.val_fraction / train.seed, so only the

@@ -48,6 +48,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "open-loop evaluation on held-out LeRobot episodes (real-robot protocol): action MSE, MLflow",
     ),
     "serve": ("pipelines.serve", "serve a policy over websockets (openpi protocol) with safety clamps"),
+    "report": (
+        "pipelines.report",
+        "one benchmark's report: dataset, training, evaluation, config and code version",
+    ),
+    "runs": (
+        "pipelines.runs",
+        "compare a benchmark's MLflow runs: params that differ, success, losses, wall time",
+    ),
 }
 
 CONFIG_DIR = Path(os.environ.get("ACOT_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
@@ -112,13 +120,65 @@ def _did_you_mean(message: str, overrides: list[str], hydra_compose) -> str | No
     return f"Did you mean {close[0]!r}?" if close else None
 
 
+def file_overrides(arg: str) -> list[str]:
+    """``@<file.yaml>[:<section>,...]`` -> that YAML mapping's leaves as plain-path overrides (``train.steps=100``),
+    of the named top-level sections only when given. Null leaves are skipped (the recipe's value applies): how
+    a DVC stage passes `params.yaml` knobs that `dvc exp run -S` may set, and how a sweep's best.yaml is
+    applied as it is."""
+    import yaml
+
+    path, _, sections = arg[1:].partition(":")
+    if not Path(path).is_file():
+        raise ValueError(f"{arg}: no such file {path!r}")
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} must hold a mapping of config keys to values")
+    if sections:
+        missing = [k for k in sections.split(",") if k not in data]
+        if missing:
+            raise ValueError(f"{arg}: {path} has no section {missing[0]!r}")
+        data = {k: data[k] for k in sections.split(",")}
+
+    def leaves(node, prefix: str = "") -> list[str]:
+        if isinstance(node, dict) and node:
+            return [o for key, value in node.items() for o in leaves(value, f"{prefix}{key}.")]
+        return [] if node is None or node == {} else [f"{prefix[:-1]}={_hydra_value(node)}"]
+
+    return leaves(data)
+
+
+def _hydra_value(value) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_hydra_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{_hydra_value(v)}" for k, v in value.items()) + "}"
+    return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+# Keys whose values are another language's text (MLflow's search syntax: spaces, quotes, operators), taken
+# verbatim rather than parsed by Hydra's override grammar: `acot runs filter="params.x = 'y'"`.
+RAW_STRING_KEYS = ("filter", "sort")
+
+
+def _raw_string(override: str) -> str:
+    key, sep, value = override.partition("=")
+    if key in RAW_STRING_KEYS and sep and not (value.startswith(("'", '"')) and value.endswith(value[0])):
+        return f"{key}={_hydra_value(value)}"
+    return override
+
+
 def _usage() -> str:
     width = max(map(len, COMMANDS))
     lines = [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
     return (
         "usage: acot <command> [key=value ...]\n\ncommands:\n" + "\n".join(lines) + "\n\n"
         "`acot <command> --help` shows the command and its composed config. Overrides follow Hydra syntax:\n"
-        "  acot collect benchmark=sim_lift collect.episodes_per_task=5 output=data/raw/sim_lift"
+        "  acot collect benchmark=sim_lift collect.episodes_per_task=5 output=data/raw/sim_lift\n"
+        "`@<file.yaml>[:<section>,...]` adds that file's keys as overrides (e.g. a sweep's best.yaml)."
     )
 
 
@@ -138,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     module = importlib.import_module(COMMANDS[command][0])
     try:
+        overrides = [o for arg in overrides for o in (file_overrides(arg) if arg.startswith("@") else [arg])]
+        overrides = [_raw_string(o) for o in overrides]
         if "--help" in overrides or "-h" in overrides:
             from omegaconf import OmegaConf
 

@@ -86,20 +86,6 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     return model_config_from_dict({**node, **derived, "state_mode": state_mode, "image_keys": image_keys})
 
 
-def tracking_config(cfg: DictConfig):
-    """The `mlflow` section with its URI resolved: the config's, else MLflow's own MLFLOW_TRACKING_URI, else one
-    absolute sqlite database for the whole project (stages run from different working directories)."""
-    import os
-
-    from acot.train.config import TrackingConfig
-
-    tracking = from_dict(TrackingConfig, plain(cfg.get("mlflow")), "mlflow")
-    if tracking.tracking_uri is not None:
-        return tracking
-    uri = os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{PROJECT_ROOT / 'mlflow.db'}"
-    return TrackingConfig(uri, tracking.experiment)
-
-
 def weights_digest(policy_dir: Path) -> str:
     """sha256 of the policy's config, statistics and weights: a resumed log must belong to the same policy
     (`acot rollout` keys its log with it; `acot serve` publishes it in its metadata frame)."""

@@ -23,31 +23,43 @@ from acot.eval.openloop import OpenLoopConfig, evaluate_openloop
 from acot.eval.policy_runner import PolicyRunner
 from acot.jsonio import write_json
 from acot.train.config import TrainConfig
-from pipelines.common import dataset_spec, plain, required_path, tracking_config
+from pipelines.common import dataset_spec, plain, required_path
 from pipelines.serve import policy_settings
+from pipelines.tracking import parent_run, resolve_policy, run_tags, tracking_config
 
 log = logging.getLogger(__name__)
 
 SCALARS = ("mse", "chunk_start_l2", "gripper_accuracy")
 
 
-def _log_mlflow(cfg: DictConfig, output: Path, name: str, settings: dict, metrics: dict) -> None:
+def _log_mlflow(
+    cfg: DictConfig, output: Path, name: str, settings: dict, metrics: dict, training: tuple[str, str] | None
+) -> None:
+    """The evaluation's own run, and its scores onto the training run of the policy (eval/<b>/openloop/...)."""
     from mlflow import MlflowClient
 
     from acot.train import tracking as T
+    from acot.train.registry import log_evaluation
 
     tracking = tracking_config(cfg)
     uri = tracking.tracking_uri
+    tags = run_tags(cfg, "openloop")
     # Nothing to resume: every evaluation is an MLflow run of its own; the record beside the metrics file
     # names the run that wrote them.
     record_dir = output.with_name(output.stem + ".mlflow")
     (record_dir / T.RUN_FILE).unlink(missing_ok=True)
-    run_id = T.start_run(uri, tracking.experiment, record_dir, name, settings, {"stage": "openloop"})
+    run_id = T.start_run(
+        uri, tracking.experiment, record_dir, name, settings, tags, parent_run(cfg, tracking, tags)
+    )
     client = MlflowClient(uri)
     flat = {k: metrics[k] for k in SCALARS if metrics[k] is not None}  # no gripper: accuracy is None
     flat.update({f"mse/{i}": v for i, v in enumerate(metrics["mse_per_dim"])})
     for key, value in flat.items():
         client.log_metric(run_id, key, float(value))
+    if training is not None:
+        client.set_tag(run_id, "training_run_id", training[1])
+        prefix = f"eval/{metrics['benchmark']}/openloop"
+        log_evaluation(training[0], training[1], prefix, flat, {f"{prefix}/mse": f"{metrics['mse']:.6g}"})
     T.finish_run(uri, run_id, [(None, output)])
 
 
@@ -60,7 +72,7 @@ def main(cfg: DictConfig) -> int:
     if settings.get("split_seed") is None:
         settings["split_seed"] = train.seed
     openloop = from_dict(OpenLoopConfig, settings, "openloop")
-    policy_dir = required_path(cfg, "policy", exists=True, example="runs/agibot_g1/policy").resolve()
+    policy_dir, training = resolve_policy(cfg, example="runs/agibot_g1/policy")
     dataset = required_path(cfg, "dataset", exists=True, example="data/lerobot/agibot_g1").resolve()
     output = required_path(cfg, "output", example="metrics/openloop.json")
 
@@ -78,7 +90,7 @@ def main(cfg: DictConfig) -> int:
         "openloop": to_dict(openloop),
         "inference": {k: v for k, v in to_dict(inference).items() if k != "device"},
     }
-    _log_mlflow(cfg, output, f"openloop-{spec.name}", settings, metrics)
+    _log_mlflow(cfg, output, f"openloop-{spec.name}", settings, metrics, training)
     grip = metrics["gripper_accuracy"]
     log.info(
         "open loop on %d episodes, %d frames: mse %.4g, first-action l2 %.4g, gripper accuracy %s",

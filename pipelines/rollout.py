@@ -26,8 +26,9 @@ from acot.eval.results import ResultLog
 from acot.eval.rollout import RolloutConfig, run_rollouts
 from acot.eval.suites import build_suite
 from acot.jsonio import write_json
-from pipelines.common import dataset_spec, plain, required_path, tracking_config, weights_digest
+from pipelines.common import dataset_spec, plain, required_path, weights_digest
 from pipelines.serve import policy_settings
+from pipelines.tracking import parent_run, resolve_policy, run_tags, tracking_config
 
 log = logging.getLogger(__name__)
 
@@ -59,27 +60,45 @@ def success_chart(metrics: dict[str, Any], title: str, path: Path) -> Path:
 
 
 def _log_mlflow(
-    cfg: DictConfig, run_dir: Path, log_path: Path, name: str, settings: dict, metrics: dict
+    cfg: DictConfig,
+    run_dir: Path,
+    log_path: Path,
+    name: str,
+    settings: dict,
+    metrics: dict,
+    training: tuple[str, str] | None,
 ) -> None:
+    """The evaluation's own run (its artifacts: videos, chart, episode log) and its results onto the training
+    run of the policy it evaluated (``eval/<benchmark>/<method>/...``), where that run is known."""
+    from mlflow import MlflowClient
+
     from acot.train import tracking as T
+    from acot.train.registry import log_evaluation
 
     tracking = tracking_config(cfg)
     uri = tracking.tracking_uri
+    tags = run_tags(cfg, "rollout")
     # The run record sits beside its log: re-running the same evaluation continues the same MLflow run.
     record_dir = log_path.with_suffix("")
-    run_id = T.start_run(uri, tracking.experiment, record_dir, name, settings, {"stage": "rollout"})
-    from mlflow import MlflowClient
-
+    run_id = T.start_run(
+        uri, tracking.experiment, record_dir, name, settings, tags, parent_run(cfg, tracking, tags)
+    )
     client = MlflowClient(uri)
     flat = {
         k: metrics[k] for k in ("success_rate", "mean_task_success", "mean_episode_length", "budget_used")
     }
+    flat["success_lower95"] = metrics["success_ci95"][0]
     flat.update({f"success/{t}": m["success_rate"] for t, m in metrics["per_task"].items()})
     for key in ("p50", "p95"):
         if key in metrics["policy_latency_ms"]:
             flat[f"policy_latency_ms/{key}"] = metrics["policy_latency_ms"][key]
     for key, value in flat.items():
         client.log_metric(run_id, key, float(value))
+    if training is not None:
+        client.set_tag(run_id, "training_run_id", training[1])
+        prefix = f"eval/{metrics['benchmark']}/{metrics['method']}"
+        success = {f"{prefix}/success_rate": f"{metrics['success_rate']:.4f}"}
+        log_evaluation(training[0], training[1], prefix, flat, {**success, f"{prefix}/run_id": run_id})
     artifacts = [
         (None, run_dir / "success.png"),
         (None, log_path),
@@ -135,11 +154,11 @@ def main(cfg: DictConfig) -> int:
         "replan_steps": rollout.replan_steps,
         "seed": rollout.seed,
     }
-    policy = None
+    policy, training = None, None
     if rollout.method == "server":
         fingerprint.update(server=_server_fingerprint(rollout.server, spec))
     if rollout.method == "policy":
-        policy_dir = required_path(cfg, "policy", exists=True, example="runs/sim/policy").resolve()
+        policy_dir, training = resolve_policy(cfg)
         inference, safety = policy_settings(cfg)
         policy = PolicySource(str(policy_dir), spec, inference, safety)
         fingerprint.update(
@@ -181,7 +200,8 @@ def main(cfg: DictConfig) -> int:
     metrics = {"benchmark": spec.name, "suite": suite.name, "method": rollout.method, **summarize(results)}
     write_json(output, metrics)
     success_chart(metrics, f"{spec.name} / {rollout.method}", run_dir / "success.png")
-    _log_mlflow(cfg, run_dir, log_file.path, f"rollout-{spec.name}-{rollout.method}", fingerprint, metrics)
+    name = f"rollout-{spec.name}-{rollout.method}"
+    _log_mlflow(cfg, run_dir, log_file.path, name, fingerprint, metrics, training)
     per_task = ", ".join(f"{t} {m['success_rate']:.0%}" for t, m in metrics["per_task"].items())
     log.info(
         "success %.1f%% over %d episodes (%s)", 100 * metrics["success_rate"], metrics["episodes"], per_task

@@ -94,6 +94,10 @@ class RootSchema:
     report: Any = _leaf(None)
     policy: Any = _leaf(None)
     repo_id: Any = _leaf(None)
+    runs: Any = _leaf()
+    reporting: Any = _leaf()
+    filter: Any = _leaf(None)  # acot runs: an MLflow search filter
+    sort: Any = _leaf(None)  # acot runs: an MLflow order_by clause
 
 
 def register() -> None:

@@ -1,6 +1,7 @@
 """Serve a trained policy over websockets with openpi's protocol (openpi-client's WebsocketClientPolicy works).
 
     acot serve policy=runs/sim/policy [serve.port=8000] [serve.host=127.0.0.1] [serve=libero]
+    acot serve benchmark=sim policy=models:/acot-sim/3      (or models:/acot-sim@<alias>: the model registry)
 
 Blocks until interrupted. `serve=<benchmark>` picks the client key aliases and the safety clamps.
 """
@@ -15,7 +16,7 @@ from acot.configs import from_dict
 from acot.eval.policy_runner import InferenceConfig, PolicyRunner
 from acot.serve.safety import SafetyConfig
 from acot.serve.server import PolicyServer, ServerConfig
-from pipelines.common import dataset_spec, plain, required_path, weights_digest
+from pipelines.common import dataset_spec, plain, weights_digest
 
 logger = logging.getLogger(__name__)
 
@@ -32,7 +33,9 @@ def policy_settings(cfg: DictConfig) -> tuple[InferenceConfig, SafetyConfig]:
 
 
 def build_server(cfg: DictConfig) -> PolicyServer:
-    policy_dir = required_path(cfg, "policy", exists=True, example="runs/sim/policy")
+    from pipelines.tracking import resolve_policy
+
+    policy_dir = resolve_policy(cfg)[0]
     serve = plain(cfg.serve)
     server_cfg = from_dict(ServerConfig, {k: serve[k] for k in SERVER_KEYS if k in serve}, "serve")
     inference, safety = policy_settings(cfg)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import subprocess
 import time
 from pathlib import Path
 
@@ -25,27 +24,11 @@ from acot.data.stats import load_stats
 from acot.jsonio import write_json
 from acot.train.config import RayConfig, TrackingConfig, TrainConfig
 from acot.train.data import EXTRA_FEATURES, check_extras
-from acot.train.loop import INIT_REPORT, TrainJob, check_init
-from pipelines.common import (
-    PROJECT_ROOT,
-    dataset_spec,
-    model_config,
-    plain,
-    required_path,
-    tracking_config,
-)
+from acot.train.loop import INIT_REPORT, TrainJob, check_init, clear_stale_run
+from pipelines.common import dataset_spec, model_config, plain, required_path, weights_digest
+from pipelines.tracking import parent_run, run_tags, tracking_config
 
 log = logging.getLogger(__name__)
-
-
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=10
-        )
-        return out.stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
 
 
 def _init_summary(run_dir: Path) -> dict | None:
@@ -111,27 +94,33 @@ def main(cfg: DictConfig) -> None:
 
     job, ray_cfg, tracking = build_job(cfg)
     run_dir = Path(job.run_dir)
+    clear_stale_run(job)  # train.checkpoint.on_mismatch=restart: another config's checkpoints go first
     run_dir.mkdir(parents=True, exist_ok=True)
     resolved = effective_config(cfg, job)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
-    tags = {
-        "dvc_stage": "train",
-        "git_commit": _git_commit(),
-        "benchmark": job.spec.name,
-        "recipe": str(cfg.recipe),
-        "model_preset": str(cfg.model.get("preset")),
-        "variant": job.model.variant,
-    }
+    tags = run_tags(cfg, "train", job.model)
     run_id = T.start_run(
-        tracking.tracking_uri, tracking.experiment, run_dir, ray_cfg.run_name or run_dir.name, resolved, tags
+        tracking.tracking_uri,
+        tracking.experiment,
+        run_dir,
+        ray_cfg.run_name or run_dir.name,
+        resolved,
+        tags,
+        parent_run(cfg, tracking, tags),
     )
     job = TrainJob(**{**job.__dict__, "mlflow_run_id": run_id})
     start = time.perf_counter()
+    monitor = None
+    if tracking.system_metrics is not None:
+        monitor = T.system_metrics(tracking.tracking_uri, run_id, tracking.system_metrics)
     try:
         result = run_ray_training(job, ray_cfg)
     except BaseException:
         T.finish_run(tracking.tracking_uri, run_id, status="FAILED")
         raise
+    finally:
+        if monitor is not None:
+            monitor.finish()
     wall = time.perf_counter() - start
 
     # Export from the final checkpoint (full, unsharded weights), whatever parallelism trained it.
@@ -168,6 +157,14 @@ def main(cfg: DictConfig) -> None:
             ("policy", run_dir / "policy"),
         ],
     )
+    if tracking.registry:
+        from acot.train.registry import model_name, register_policy
+
+        name = model_name(job.spec.name)
+        version = register_policy(
+            tracking.tracking_uri, name, run_id, {"sha256": weights_digest(run_dir / "policy"), **tags}
+        )
+        log.info("registered the policy as models:/%s/%s", name, version)
     log.info(
         "trained %d steps in %.0fs (%d resumes) -> %s",
         result["step"],

@@ -54,6 +54,20 @@ def data_files(root: Path) -> list[Path]:
     return files
 
 
+def fingerprint(root: Path) -> str:
+    """A short digest of a dataset's content as far as cheaply known: meta/info.json and the relative path and
+    size of every file of meta/, data/ and videos/. The same dataset checked out elsewhere (a DVC experiment's
+    copy) has the same one."""
+    import hashlib
+
+    root = Path(root)
+    digest = hashlib.sha256((root / "meta" / "info.json").read_bytes())
+    files = [p for part in ("meta", "data", "videos") for p in (root / part).rglob("*") if p.is_file()]
+    for path in sorted(files):
+        digest.update(f"{path.relative_to(root)}:{path.stat().st_size}\n".encode())
+    return digest.hexdigest()[:16]
+
+
 def load_frames(root: Path, keys: Sequence[str]) -> pd.DataFrame:
     """The frames table with the bookkeeping columns and ``keys`` (those present), sorted by episode (stably)."""
     files = data_files(root)

@@ -154,6 +154,11 @@ def save_checkpoint(
     return final
 
 
+def read_checkpoint_config(path: Path) -> dict[str, Any]:
+    """The resolved config a checkpoint was written with (without loading its tensors)."""
+    return json.loads((Path(path) / "state.json").read_text())["config"]
+
+
 def load_checkpoint(
     path: Path,
     *,

@@ -109,10 +109,16 @@ class DataConfig:
 class CheckpointConfig:
     every: int = 1000  # steps between checkpoints (one is always written at the end)
     keep_last: int = 2
+    # The run directory holds checkpoints of another configuration: `refuse` (resuming would mix two
+    # experiments), or `restart`: clear the directory's training state and train afresh (the DVC stage's
+    # choice: a changed param is a new experiment, whose predecessor's policy DVC has cached)
+    on_mismatch: str = "refuse"
 
     def __post_init__(self):
         if self.every < 1 or self.keep_last < 1:
             raise ValueError("train.checkpoint.every and keep_last must be >= 1")
+        if self.on_mismatch not in ("refuse", "restart"):
+            raise ValueError(f"train.checkpoint.on_mismatch={self.on_mismatch!r}; use refuse or restart")
 
 
 @dataclass(frozen=True)
@@ -209,4 +215,18 @@ class RayConfig:
 @dataclass(frozen=True)
 class TrackingConfig:
     tracking_uri: str | None = None  # None: no MLflow tracking (the `acot train` stage always sets one)
-    experiment: str = "acot"
+    experiment: str | None = None  # None: one experiment per benchmark, "acot/<benchmark>"
+    # Nest the run under a parent: a run id, or "dvc" for the pipeline run of this DVC invocation (one parent
+    # per benchmark, code version, params.yaml and DVC experiment: the stages of one `dvc repro` share it)
+    parent: str | None = None
+    registry: bool = True  # `acot train` registers the policy as a version of the model "acot-<benchmark>"
+    # seconds between samples of the training driver's machine (CPU / GPU utilisation, memory); null: off
+    system_metrics: float | None = 10.0
+
+    def __post_init__(self):
+        if self.experiment is not None and not self.experiment.strip():
+            raise ValueError("mlflow.experiment is empty; leave it null for acot/<benchmark>")
+        if self.system_metrics is not None and not self.system_metrics > 0:
+            raise ValueError(
+                f"mlflow.system_metrics={self.system_metrics}: seconds > 0, or null to turn it off"
+            )

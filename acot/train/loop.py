@@ -20,6 +20,7 @@ import torch
 import torch.distributed as dist
 
 from acot.configs import to_dict
+from acot.data import lerobot_files
 from acot.data.normalize import Normalizer
 from acot.data.spec import DatasetSpec
 from acot.jsonio import write_json
@@ -27,7 +28,7 @@ from acot.model.config import ModelConfig, model_config_to_dict
 from acot.model.freeze import cast_frozen
 from acot.model.policy import ACoTPolicy
 from acot.train import data as D
-from acot.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from acot.train.checkpoint import latest_checkpoint, load_checkpoint, read_checkpoint_config, save_checkpoint
 from acot.train.config import BatchLayout, TrainConfig
 from acot.train.ema import EMA
 from acot.train.frame_cache import cache_bytes, open_frame_cache
@@ -61,7 +62,7 @@ class TrainJob:
         return {
             "model": model_config_to_dict(self.model),
             "train": to_dict(self.train),
-            "dataset": str(self.dataset),
+            "dataset": lerobot_files.fingerprint(self.dataset),  # its content, wherever it is checked out
         }
 
 
@@ -207,6 +208,36 @@ def _init_from_pi05(policy: ACoTPolicy, job: TrainJob, env: Dist) -> dict[str, i
         write_json(Path(job.run_dir) / INIT_REPORT, {"checkpoint": str(job.model.init), **report.as_dict()})
         log.info("model.init %s: %s", job.model.init, report.summary())
     return report.as_dict()["counts"]
+
+
+# what a training run leaves in its directory besides the exported policy (cleared by a restart)
+RUN_STATE = ("checkpoints", "ray", "history.jsonl", "train_result.json", INIT_REPORT, "mlflow_run.json")
+
+
+def clear_stale_run(job: TrainJob) -> bool:
+    """With train.checkpoint.on_mismatch=restart: if the run directory's checkpoints belong to another
+    configuration, remove the directory's training state (checkpoints, history, the MLflow run record, ...) so
+    the run starts afresh. -> whether it did. Called by the driver before anything else touches the run."""
+    import shutil
+
+    run_dir = Path(job.run_dir)
+    latest = latest_checkpoint(run_dir / "checkpoints")
+    if job.train.checkpoint.on_mismatch != "restart" or latest is None:
+        return False
+    try:
+        _check_resumable(read_checkpoint_config(latest), job.resolved_config(), latest)
+        return False
+    except ValueError as e:
+        log.warning("train.checkpoint.on_mismatch=restart: %s; starting afresh", str(e).split(";")[0])
+    for name in RUN_STATE:
+        path = run_dir / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+    for marker in run_dir.glob("fault_injected_at_*"):
+        marker.unlink()
+    return True
 
 
 def _fully_shard(policy: ACoTPolicy, loss_fn: torch.nn.Module) -> torch.nn.Module:

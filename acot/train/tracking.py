@@ -75,6 +75,11 @@ def flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
     return flat
 
 
+def experiment_id(client, experiment: str) -> str:
+    found = client.get_experiment_by_name(experiment)
+    return found.experiment_id if found else client.create_experiment(experiment)
+
+
 def start_run(
     uri: str,
     experiment: str,
@@ -82,8 +87,10 @@ def start_run(
     run_name: str,
     params: Mapping[str, Any],
     tags: Mapping[str, str],
+    parent_run_id: str | None = None,
 ) -> str:
-    """Create the MLflow run of this training run, or return the existing one's id (resume). -> run id."""
+    """Create the MLflow run of this training run (nested under ``parent_run_id`` when given), or return the
+    existing one's id (resume). -> run id."""
     from mlflow import MlflowClient
 
     check_tracking_uri(uri)
@@ -94,9 +101,8 @@ def start_run(
         if saved.get("tracking_uri") == uri:
             client.update_run(saved["run_id"], status="RUNNING")
             return saved["run_id"]
-    found = client.get_experiment_by_name(experiment)
-    experiment_id = found.experiment_id if found else client.create_experiment(experiment)
-    run = client.create_run(experiment_id, run_name=run_name, tags=dict(tags))
+    tags = {**tags, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {})}
+    run = client.create_run(experiment_id(client, experiment), run_name=run_name, tags=tags)
     flat = flatten(params)
     items = list(flat.items())
     from mlflow.entities import Param
@@ -104,6 +110,23 @@ def start_run(
     for i in range(0, len(items), 100):  # log_batch takes at most 100 params per call
         client.log_batch(run.info.run_id, params=[Param(k, v) for k, v in items[i : i + 100]])
     write_json(record, {"tracking_uri": uri, "run_id": run.info.run_id, "experiment": experiment})
+    return run.info.run_id
+
+
+PIPELINE_KEY = "acot.pipeline_key"  # the tag that identifies a pipeline's parent run
+
+
+def pipeline_run(uri: str, experiment: str, key: str, name: str, tags: Mapping[str, str]) -> str:
+    """The parent run of the pipeline identified by ``key``, created by the first stage that asks. -> id."""
+    from mlflow import MlflowClient
+
+    check_tracking_uri(uri)
+    client = MlflowClient(uri)
+    exp = experiment_id(client, experiment)
+    found = client.search_runs([exp], filter_string=f"tags.`{PIPELINE_KEY}` = '{key}'", max_results=1)
+    if found:
+        return found[0].info.run_id
+    run = client.create_run(exp, run_name=name, tags={**tags, PIPELINE_KEY: key, "stage": "pipeline"})
     return run.info.run_id
 
 
@@ -121,6 +144,18 @@ def finish_run(
         elif path.is_file():
             client.log_artifact(run_id, str(path), artifact_path=sub or None)
     client.set_terminated(run_id, status=status)
+
+
+def system_metrics(uri: str, run_id: str, interval_s: float = 10.0):
+    """MLflow's monitor of this machine's CPU, memory, disk and (with pynvml) GPU use, logged into the run
+    every ``interval_s`` until ``.finish()``; None where MLflow cannot sample (psutil missing)."""
+    try:
+        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+    except ImportError:
+        return None
+    monitor = SystemMetricsMonitor(run_id, sampling_interval=interval_s, tracking_uri=uri)
+    monitor.start()
+    return monitor
 
 
 class MlflowSink:

@@ -1,8 +1,10 @@
-"""End-to-end smoke run of the whole DVC pipeline (collect -> convert -> validate -> stats -> ...) on Lift.
+"""End-to-end smoke run of the whole DVC pipeline (collect -> ... -> train -> rollout -> report) on Lift.
 
-Runs the real `dvc repro` in a scratch git checkout of the project's dvc.yaml/params.yaml/configs, then checks
-what a user would: the dataset loads with lerobot, the QA report passed and drew its PNGs, the statistics are
-there, and an unchanged rerun does nothing.
+Runs the real `dvc repro` in a scratch git checkout of the project's dvc.yaml/params.yaml/configs (the `smoke`
+recipe: a few steps of the tiny model), then checks what a user would: the dataset loads with lerobot, the QA
+report passed and drew its PNGs, the statistics are there, the report's numbers are the stages' own, `dvc
+plots show` renders, an unchanged rerun does nothing, an edited param reruns only what depends on it, and a
+queued grid of two DVC experiments runs and is listed with its success rate beside its params.
 """
 
 import json
@@ -18,6 +20,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 VENV_BIN = Path(sys.executable).parent
+B = "sim_lift"
 
 
 def _run(cmd, cwd, env):
@@ -34,14 +37,11 @@ def project(tmp_path_factory):
     shutil.copy(ROOT / "dvc.yaml", work / "dvc.yaml")
     shutil.copy(ROOT / ".dvcignore", work / ".dvcignore")
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
-    params["benchmark"] = "sim_lift"
+    params["benchmarks"] = {B: {"recipe": "smoke"}}  # a few optimiser steps of the tiny model
     params["collect"].update(episodes_per_task=2, workers=1)
     params["convert"]["workers"] = 1
-    # Smoke sizes for the later stages: a few optimiser steps of the tiny model on one Ray worker.
-    params["recipe"] = "smoke"
     params["ray"]["num_workers"] = 1
-    if "rollout" in params:
-        params["rollout"].update(episodes=1, workers=1)
+    params["rollout"].update(episodes=1, reference_episodes=1, workers=1)
     (work / "params.yaml").write_text(yaml.safe_dump(params))
     env = dict(
         os.environ,
@@ -59,7 +59,14 @@ def project(tmp_path_factory):
     _run(["dvc", "init", "-q"], work, env)
     start = time.perf_counter()
     log = _run(["dvc", "repro"], work, env)
-    return work, env, log, time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    _run(["git", "add", "-A"], work, env)  # `dvc exp` needs a commit to start from
+    _run(["git", "commit", "-qm", "smoke"], work, env)
+    return work, env, log, seconds
+
+
+def _json(work: Path, path: str) -> dict:
+    return json.loads((work / path).read_text())
 
 
 def test_pipeline_outputs(project):
@@ -67,26 +74,116 @@ def test_pipeline_outputs(project):
 
     work, _, log, seconds = project
     print(f"dvc repro (smoke) took {seconds:.0f}s")
-    collect = json.loads((work / "metrics/collect.json").read_text())
+    collect = _json(work, f"metrics/{B}/collect.json")
     assert collect["tasks"]["lift"]["successes"] == 2
-    ds = LeRobotDataset("local/sim_lift", root=work / "data/lerobot/sim_lift")
+    ds = LeRobotDataset(f"local/{B}", root=work / f"data/lerobot/{B}")
     assert ds.num_episodes == 2 and ds.fps == 20
     item = ds[0]
     assert item["observation.images.front"].shape == (3, 64, 64)
     assert item["task"] == "lift the red cube"
-    qa = json.loads((work / "reports/qa/sim_lift/qa.json").read_text())
+    qa = _json(work, f"reports/qa/{B}/qa.json")
     assert qa["ok"] and qa["num_episodes"] == 2
-    assert len(list((work / "reports/qa/sim_lift/visual").glob("*.png"))) >= 2
-    stats = json.loads((work / "data/stats/sim_lift.json").read_text())
+    assert len(list((work / f"reports/qa/{B}/visual").glob("*.png"))) >= 2
+    stats = _json(work, f"data/stats/{B}.json")
     assert stats["actions"]["count"] == len(ds)
-    assert set(stats) >= {"state", "actions", "coarse_actions"}
+    assert set(stats) >= {"state", "actions", "coarse_actions", "env_state"}
+    train = _json(work, f"metrics/{B}/train.json")
+    assert train["final_step"] == 4 and (work / f"runs/{B}/policy/model.safetensors").is_file()
+    rollout = _json(work, f"metrics/{B}/rollout.json")
+    assert rollout["episodes"] == 1 and rollout["method"] == "policy"
+
+
+def test_report_holds_the_stages_numbers(project):
+    work, *_ = project
+    summary = _json(work, f"metrics/{B}/summary.json")
+    qa, train = _json(work, f"reports/qa/{B}/qa.json"), _json(work, f"metrics/{B}/train.json")
+    rollout = _json(work, f"metrics/{B}/rollout.json")
+    assert (summary["benchmark"], summary["recipe"]) == (B, "smoke")
+    assert (
+        summary["dataset"]["episodes"] == qa["num_episodes"]
+        and summary["dataset"]["frames"] == qa["num_frames"]
+    )
+    assert summary["dataset"]["qa_errors"] == qa["num_errors"] == 0
+    assert summary["training"]["final_step"] == train["final_step"]
+    assert (
+        summary["training"]["loss"] == train["loss"]
+        and summary["training"]["wall_seconds"] == train["wall_seconds"]
+    )
+    evaluation = summary["evaluation"]
+    assert evaluation["success_rate"] == rollout["success_rate"]
+    assert evaluation["success_ci95"] == rollout["success_ci95"]
+    assert evaluation["per_task"]["lift"]["successes"] == rollout["per_task"]["lift"]["successes"]
+    for name in ("expert", "random"):
+        reference = _json(work, f"metrics/{B}/rollout_{name}.json")
+        assert summary["references"][name]["success_rate"] == reference["success_rate"]
+        assert reference["method"] == name
+    assert summary["references"]["expert"]["success_rate"] == 1.0  # the scripted expert lifts
+    assert len(summary["git_commit"]) >= 7 and len(summary["dvc_lock_sha256"]) == 64
+    report = (work / f"reports/{B}/report.md").read_text()
+    assert f"{train['final_step']} steps" in report and "| expert |" in report and "| random |" in report
+    assert (
+        "![training curves](loss_curves.png)" in report and (work / f"reports/{B}/loss_curves.png").is_file()
+    )
+    curve = (work / f"metrics/{B}/train_curve.csv").read_text().splitlines()
+    history = [json.loads(line) for line in (work / f"runs/{B}/history.jsonl").read_text().splitlines()]
+    logged = sorted({row["step"] for row in history if "loss" in row or "val/loss" in row})
+    assert curve[0].startswith("step,loss") and [int(row.split(",")[0]) for row in curve[1:]] == logged
+    assert logged[-1] == train["final_step"]
+    assert (work / f"metrics/{B}/success.csv").read_text().splitlines()[1].startswith("lift,")
+
+
+def test_plots_render(project, tmp_path):
+    work, env, _, _ = project
+    _run(["dvc", "plots", "show", "--out", str(tmp_path / "plots")], work, env)
+    html = (tmp_path / "plots" / "index.html").read_text()
+    assert f"metrics_{B}_train_curve_csv" in html and f"metrics_{B}_success_csv" in html  # one chart each
+    assert '"step": "4"' in html  # the curve's data (its last logged step) are in the page
 
 
 def test_unchanged_rerun_does_nothing(project):
     work, env, _, _ = project
     start = time.perf_counter()
     log = _run(["dvc", "repro"], work, env)
-    assert time.perf_counter() - start < 30
-    stages = yaml.safe_load((work / "dvc.yaml").read_text())["stages"]
-    for stage in stages:
-        assert f"Stage '{stage}' didn't change, skipping" in log
+    assert time.perf_counter() - start < 5
+    for stage in yaml.safe_load((work / "dvc.yaml").read_text())["stages"]:
+        assert f"Stage '{stage}@{B}' didn't change, skipping" in log
+
+
+def test_an_edited_param_reruns_only_the_stages_that_depend_on_it(project):
+    work, env, _, _ = project
+    params = yaml.safe_load((work / "params.yaml").read_text())
+    params["rollout"]["episodes"] = 2
+    (work / "params.yaml").write_text(yaml.safe_dump(params))
+    log = _run(["dvc", "repro"], work, env)
+    assert f"Running stage 'rollout@{B}'" in log and f"Running stage 'report@{B}'" in log
+    for stage in ("collect", "convert", "validate", "stats", "train", "reference"):
+        assert f"Stage '{stage}@{B}' didn't change, skipping" in log
+    assert _json(work, f"metrics/{B}/rollout.json")["episodes"] == 2
+    assert _json(work, f"metrics/{B}/summary.json")["evaluation"]["episodes"] == 2
+    _run(["git", "commit", "-qam", "two rollout episodes"], work, env)
+
+
+def test_a_queued_grid_of_experiments_runs_and_compares(project):
+    work, env, _, _ = project
+    grid = {"seed1": ["train.seed=1"], "steps6": ["train.steps=6", "model.variant=iar"]}
+    for name, sets in grid.items():
+        _run(["dvc", "exp", "run", "--queue", *(a for s in sets for a in ("-S", s)), "-n", name], work, env)
+    _run(["dvc", "queue", "start", "-j", "1"], work, env)
+    deadline = time.time() + 900
+    while True:
+        status = _run(["dvc", "queue", "status"], work, env)
+        if "Queued" not in status and "Running" not in status:
+            break
+        assert time.time() < deadline, status
+        time.sleep(5)
+    assert status.count("Success") == 2, status
+    table = _run(["dvc", "exp", "show", "--csv"], work, env)
+    header, *rows = [line.split(",") for line in table.strip().splitlines()]
+    rows = {row[0]: dict(zip(header, row)) for row in rows if row[0] in grid}
+    assert set(rows) == set(grid)
+    assert rows["seed1"]["train.seed"] == "1" and rows["steps6"]["train.steps"] == "6"
+    assert rows["steps6"]["model.variant"] == "iar"
+    success = [c for c in header if c.endswith("evaluation.success_rate")]
+    steps = [c for c in header if c.endswith("training.final_step")]
+    assert success and all(row[success[0]] != "" for row in rows.values())
+    assert steps and rows["steps6"][steps[0]] == "6"  # the -S value reached the training

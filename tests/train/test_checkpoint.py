@@ -99,3 +99,28 @@ def test_resume_refuses_a_different_configuration(trained):
     )
     with pytest.raises(ValueError, match="different configuration.*seed"):
         build_state(changed, Dist())
+
+
+def test_a_changed_configuration_restarts_the_run_where_asked(trained, tmp_path):
+    """train.checkpoint.on_mismatch=restart (the DVC stage's): another config's checkpoints, history and MLflow
+    record are cleared so the run starts afresh; the same config is left alone, and refuse stays the default."""
+    import dataclasses
+    import shutil
+
+    from acot.train.checkpoint import latest_checkpoint
+    from acot.train.loop import clear_stale_run
+
+    run = tmp_path / "run"
+    shutil.copytree(trained.run_dir, run)
+    (run / "mlflow_run.json").write_text("{}")
+    same = dataclasses.replace(trained, run_dir=run)
+    assert not clear_stale_run(same)  # on_mismatch=refuse: never touches the directory
+    restart = dataclasses.replace(same.train.checkpoint, on_mismatch="restart")
+    same = dataclasses.replace(same, train=dataclasses.replace(same.train, checkpoint=restart))
+    assert not clear_stale_run(same) and latest_checkpoint(run / "checkpoints") is not None  # same config
+    changed = dataclasses.replace(same, train=dataclasses.replace(same.train, seed=5))
+    assert clear_stale_run(changed)
+    assert latest_checkpoint(run / "checkpoints") is None
+    assert not (run / "mlflow_run.json").exists() and not (run / "history.jsonl").exists()
+    state, counters = build_state(changed, Dist())  # now a fresh run of the new config
+    assert state.step == 0 and counters["resumes"] == 0

@@ -1,4 +1,6 @@
-"""`acot train` end to end against a real `mlflow server` on loopback: outputs, metrics, params, artifacts."""
+"""`acot train` and `acot openloop` end to end against a real `mlflow server` on loopback: outputs, metrics,
+params, artifacts, the experiment per benchmark, the pipeline's parent run, the model registry, evaluation
+results on the training run, and serving a registered policy."""
 
 from __future__ import annotations
 
@@ -67,9 +69,10 @@ def test_unreachable_server_fails_fast():
         check_tracking_uri("sqlite:///relative/mlflow.db")
 
 
-def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path):
+def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path, monkeypatch):
     from mlflow import MlflowClient
 
+    monkeypatch.setenv("ACOT_MODEL_CACHE", str(tmp_path / "models"))
     root, stats = dataset
     run = tmp_path / "run"
     overrides = [
@@ -81,7 +84,8 @@ def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path):
         "ray.num_workers=1",
         f"report={tmp_path / 'metrics' / 'train.json'}",
         f"mlflow.tracking_uri={mlflow_server}",
-        "mlflow.experiment=acot-test",
+        "mlflow.parent=dvc",
+        "mlflow.system_metrics=0.5",
         "model.action_dim=7",
         "model.state_dim=8",
         "model.state_mode=continuous",
@@ -109,11 +113,25 @@ def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path):
     }
 
     client = MlflowClient(mlflow_server)
-    experiment = client.get_experiment_by_name("acot-test")
-    (mlrun,) = client.search_runs([experiment.experiment_id])
+    experiment = client.get_experiment_by_name("acot/sim")  # one experiment per benchmark
+    runs = client.search_runs([experiment.experiment_id], filter_string="tags.stage = 'train'")
+    (mlrun,) = runs
     assert mlrun.info.status == "FINISHED" and mlrun.info.run_id == metrics["mlflow_run_id"]
     assert mlrun.data.params["train.steps"] == "4" and mlrun.data.params["model.preset"] == "tiny"
-    assert mlrun.data.tags["dvc_stage"] == "train" and len(mlrun.data.tags["git_commit"]) >= 7
+    assert mlrun.data.params["train.optim.lr"] == "0.001"  # the effective value (the recipe's), never ???
+    tags = mlrun.data.tags
+    assert (tags["benchmark"], tags["recipe"], tags["model_preset"], tags["variant"]) == (
+        "sim",
+        "sim",
+        "tiny",
+        "ear_iar",
+    )
+    assert len(tags["git_commit"]) >= 7 and tags["git_dirty"] in ("true", "false")
+    (parent,) = client.search_runs([experiment.experiment_id], filter_string="tags.stage = 'pipeline'")
+    assert tags["mlflow.parentRunId"] == parent.info.run_id
+    assert any(k.startswith("system/cpu_utilization") for k in mlrun.data.metrics)  # MLflow's system metrics
+    (version,) = client.search_model_versions("name = 'acot-sim'")
+    assert version.run_id == mlrun.info.run_id and len(version.tags["sha256"]) == 64
     expected = {
         "loss",
         "action_flow",
@@ -133,10 +151,54 @@ def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path):
     assert {"config.yaml", "loss_curves.png", "metrics.json", "policy"} <= artifacts
     assert "policy/model.safetensors" in {a.path for a in client.list_artifacts(mlrun.info.run_id, "policy")}
 
-    # The same command again resumes the finished run: no new MLflow run, no new steps.
+    # The same command again resumes the finished run: no new MLflow run, no new steps, no new version.
     assert acot(["train", *overrides]) == 0
-    assert len(client.search_runs([experiment.experiment_id])) == 1
+    assert len(client.search_runs([experiment.experiment_id], filter_string="tags.stage = 'train'")) == 1
     assert json.loads((run / "metrics.json").read_text())["resumes"] == 1
+    assert len(client.search_model_versions("name = 'acot-sim'")) == 1
+
+    # Evaluating the registered policy puts its results onto the training run and its model version, and
+    # nests the evaluation's own run under the same pipeline run.
+    evaluation = [
+        "benchmark.spec.chunk.action_horizon=6",
+        "benchmark.spec.chunk.ref_horizon=4",
+        f"mlflow.tracking_uri={mlflow_server}",
+        "mlflow.parent=dvc",
+        f"dataset={root}",
+        "policy=models:/acot-sim/1",
+        f"output={tmp_path / 'openloop.json'}",
+        "openloop.stride=10",
+        "train.data.val_fraction=0.25",
+    ]
+    assert acot(["openloop", *evaluation]) == 0
+    mse = json.loads((tmp_path / "openloop.json").read_text())["mse"]
+    trained = client.get_run(mlrun.info.run_id)
+    assert trained.data.metrics["eval/sim/openloop/mse"] == pytest.approx(mse)
+    assert client.get_model_version("acot-sim", "1").tags["eval/sim/openloop/mse"] == f"{mse:.6g}"
+    (evaluated,) = client.search_runs([experiment.experiment_id], filter_string="tags.stage = 'openloop'")
+    assert evaluated.data.tags["training_run_id"] == mlrun.info.run_id
+    assert evaluated.data.tags["mlflow.parentRunId"] == parent.info.run_id
+
+    # `acot serve policy=models:/...` serves the registered weights: the same digest as the run's policy
+    from pipelines.cli import compose
+    from pipelines.common import weights_digest
+    from pipelines.serve import build_server
+
+    cfg = compose([*evaluation[:3], "policy=models:/acot-sim/1"])
+    from acot.serve.protocol import unpackb
+
+    server = build_server(cfg)
+    served = unpackb(server._metadata)["policy_sha256"]
+    assert served == weights_digest(run / "policy") == version.tags["sha256"]
+
+    # `acot runs`: the comparison table of the benchmark's training runs, with their evaluation results
+    import pandas as pd
+
+    assert acot(["runs", f"mlflow.tracking_uri={mlflow_server}", f"output={tmp_path / 'runs.csv'}"]) == 0
+    table = pd.read_csv(tmp_path / "runs.csv")
+    assert len(table) == 1 and table["id"][0] == mlrun.info.run_id[:8]
+    assert table["eval/sim/openloop/mse"][0] == pytest.approx(mse, abs=1e-4)
+    assert acot(["runs", f"mlflow.tracking_uri={mlflow_server}", "filter=params.train.steps = '99'"]) == 0
 
 
 def test_acot_train_reports_user_errors_before_starting_ray(dataset, tmp_path, capsys):
