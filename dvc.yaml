@@ -18,6 +18,7 @@ stages:
         - acot/data/raw_hdf5.py
         - pipelines/collect.py
         - configs/benchmark
+        - configs/config.yaml  # the collect section's defaults
       params:
         - collect
       outs:
@@ -39,6 +40,7 @@ stages:
         - acot/data/spec.py
         - pipelines/convert.py
         - configs/benchmark
+        - configs/config.yaml  # the convert section (codec)
       params:
         - convert
       outs:
@@ -103,12 +105,19 @@ stages:
         - configs/model
         - configs/benchmark
       params:
-        - benchmarks
+        - benchmarks.${key}
         - train
         - model
         - ray
       outs:
         - runs/${key}/policy
+        # what the report and the evaluations read of the run (persist: a resumed run appends to them)
+        - runs/${key}/history.jsonl:
+            persist: true
+        - runs/${key}/mlflow_run.json:
+            persist: true
+            cache: false
+        - runs/${key}/loss_curves.png
       metrics:
         - metrics/${key}/train.json:
             cache: false
@@ -119,7 +128,7 @@ stages:
     foreach: ${benchmarks}
     do:
       cmd: >-
-        acot rollout benchmark=${key} policy=runs/${key}/policy output=metrics/${key}/rollout.json
+        acot rollout benchmark=${key} recipe=${item.recipe} policy=runs/${key}/policy output=metrics/${key}/rollout.json
         rollout.episodes=${rollout.episodes} rollout.workers=${rollout.workers}
         rollout.dir=reports/rollout/${key}/policy mlflow.parent=dvc
       deps:
@@ -187,7 +196,10 @@ stages:
         - metrics/${key}/rollout.json
         - metrics/${key}/rollout_expert.json
         - metrics/${key}/rollout_random.json
+        - runs/${key}/history.jsonl
+        - runs/${key}/loss_curves.png
         - pipelines/report.py
+        - configs/config.yaml  # the reporting section
       outs:
         - reports/${key}:
             cache: false

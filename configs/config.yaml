@@ -57,7 +57,8 @@ reporting:
   collect: metrics/${benchmark.name}/collect.json
   convert: metrics/${benchmark.name}/convert.json
   qa: reports/qa/${benchmark.name}/qa.json
-  run: runs/${benchmark.name}
+  train_metrics: metrics/${benchmark.name}/train.json
+  run: runs/${benchmark.name}     # history.jsonl and loss_curves.png of the training run
   rollout: metrics/${benchmark.name}/rollout.json
   references:
     expert: metrics/${benchmark.name}/rollout_expert.json

@@ -218,11 +218,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"acot {command}: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:
+        import yaml
         from hydra.errors import HydraException
+        from mlflow.exceptions import MlflowException
         from omegaconf.errors import OmegaConfBaseException
 
-        if isinstance(e, HydraException | OmegaConfBaseException):
+        if isinstance(e, HydraException | OmegaConfBaseException | yaml.YAMLError):
             print(f"acot {command}: config error: {e}", file=sys.stderr)
+            return 2
+        if isinstance(e, MlflowException):  # e.g. a malformed `acot runs filter=`
+            print(f"acot {command}: MLflow error: {e.message}", file=sys.stderr)
             return 2
         raise
 

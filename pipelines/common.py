@@ -46,7 +46,8 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
     """The model config: the recipe's preset and method options (and the command line's `model.*`), with its
     data-facing fields taken from the benchmark, the single source of truth.
 
-    Presets describe network sizes; action dim, horizons (H, H_ref), the state input, the cameras and the
+    Presets describe network sizes; action dim (at least the benchmark's: more pads with zero dims, as the
+    official recipe pads to 32), horizons (H, H_ref), the state input, the cameras and the
     width of the environment state the conditioning trains on come from the benchmark's DatasetSpec (the
     state width from its statistics; None before they exist: the preset's then). An explicit `model.<field>=`
     that disagrees with the benchmark is an error rather than a silent mismatch between data and model, and
@@ -73,6 +74,8 @@ def model_config(cfg: DictConfig, spec: DatasetSpec, state_dim: int | None):
                 "model.conditioning.kind=none"
             )
         derived["conditioning"] = {**conditioning, "env_state_dim": spec.features.env_state_dim}
+    if node.get("action_dim", derived["action_dim"]) > derived["action_dim"]:
+        derived["action_dim"] = node["action_dim"]  # padded with zero dims, as the official recipe's 32
     clash = {
         k: (node[k], v) for k, v in derived.items() if k in node and node[k] != v and k != "conditioning"
     }

@@ -12,6 +12,7 @@ one MLflow run.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
@@ -63,16 +64,27 @@ def _log_mlflow(
     T.finish_run(uri, run_id, [(None, output)])
 
 
+def _training_config(cfg: DictConfig, policy_dir: Path) -> TrainConfig:
+    """The train config of the run that wrote the policy (its effective config.yaml beside it), else the one
+    composed here: only its held-out episodes are scored."""
+    import yaml
+
+    written = policy_dir.parent / "config.yaml"
+    if written.is_file():
+        return from_dict(TrainConfig, (yaml.safe_load(written.read_text()) or {}).get("train"), "train")
+    return from_dict(TrainConfig, plain(cfg.train), "train")
+
+
 def main(cfg: DictConfig) -> int:
     spec = dataset_spec(cfg)
-    settings = plain(cfg.openloop)
-    train = from_dict(TrainConfig, plain(cfg.train), "train")  # the split the training run held out
-    if settings.get("val_fraction") is None:
-        settings["val_fraction"] = train.data.val_fraction
-    if settings.get("split_seed") is None:
-        settings["split_seed"] = train.seed
-    openloop = from_dict(OpenLoopConfig, settings, "openloop")
+    openloop = from_dict(OpenLoopConfig, plain(cfg.openloop), "openloop")
     policy_dir, training = resolve_policy(cfg, example="runs/agibot_g1/policy")
+    train = _training_config(cfg, policy_dir)  # null: the split the training run held out
+    openloop = dataclasses.replace(
+        openloop,
+        val_fraction=train.data.val_fraction if openloop.val_fraction is None else openloop.val_fraction,
+        split_seed=train.seed if openloop.split_seed is None else openloop.split_seed,
+    )
     dataset = required_path(cfg, "dataset", exists=True, example="data/lerobot/agibot_g1").resolve()
     output = required_path(cfg, "output", example="metrics/openloop.json")
 

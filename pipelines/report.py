@@ -22,6 +22,7 @@ import csv
 import hashlib
 import json
 import logging
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -217,7 +218,7 @@ def main(cfg: DictConfig) -> int:
     inputs = plain(cfg.reporting)
     metrics_dir = Path(inputs.pop("metrics_dir"))
     run_dir = Path(inputs["run"]) if inputs.get("run") else None
-    inputs["train_metrics"] = str(run_dir / "metrics.json") if run_dir else None
+    # (the stage's tracked copy of <run>/metrics.json: a DVC checkout restores it with the policy)
     summary = summarize(str(cfg.benchmark.name), str(cfg.get("recipe")), inputs)
     out_dir.mkdir(parents=True, exist_ok=True)
     curves = None
@@ -226,7 +227,7 @@ def main(cfg: DictConfig) -> int:
         shutil.copyfile(run_dir / "loss_curves.png", curves)
     video_root = Path(inputs["videos"]) if inputs.get("videos") else None
     videos = sorted(video_root.rglob("*.mp4")) if video_root and video_root.is_dir() else []
-    links = [Path("..") / ".." / v for v in videos]  # relative to reports/<b>/ (the project root's layout)
+    links = [Path(os.path.relpath(v, out_dir)) for v in videos]
     (out_dir / "report.md").write_text(markdown(summary, links, out_dir, curves))
     write_json(metrics_dir / "summary.json", summary)
     write_csvs(summary, run_dir, metrics_dir)

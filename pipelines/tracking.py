@@ -43,10 +43,15 @@ def git_version() -> tuple[str, bool]:
         for root in (Path.cwd(), PROJECT_ROOT):
             commit = git(root, "rev-parse", "HEAD")
             if commit:
-                return commit, bool(git(root, "status", "--porcelain", "--untracked-files=no"))
+                # what DVC writes during a run (dvc.lock, metrics) does not count as a change of the code
+                status = git(root, "status", "--porcelain", "--untracked-files=no", "--", ".", *_DVC_WRITES)
+                return commit, bool(status)
     except OSError:
         pass
     return "unknown", False
+
+
+_DVC_WRITES = (":(exclude)dvc.lock", ":(exclude)metrics")
 
 
 def run_tags(cfg: DictConfig, stage: str, model=None) -> dict[str, str]:

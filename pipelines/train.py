@@ -11,6 +11,7 @@ the same MLflow run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -68,7 +69,9 @@ def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
     if spec.use_state and state_stats is None:
         raise ValueError(f"benchmark {spec.name} feeds state (spec.use_state) but {stats} has none")
     model = model_config(cfg, spec, None if state_stats is None else len(state_stats["mean"]))
-    check_init(model)
+    if model.init is not None:
+        model = dataclasses.replace(model, init=str(Path(model.init).expanduser().resolve()))
+    check_init(model)  # before Ray: a missing file or a checkpoint that does not fit fails here
     train = from_dict(TrainConfig, plain(cfg.train), "train")
     ray_cfg = from_dict(RayConfig, plain(cfg.ray), "ray")
     train.batch_layout(ray_cfg.num_workers)  # the global batch must split over the workers

@@ -47,11 +47,10 @@ def test_every_benchmark_and_recipe_is_listed():
 def test_pairs_meant_to_work_compose_and_validate(benchmark, recipe):
     cfg, spec, model, train = typed([f"benchmark={benchmark}", f"recipe={recipe}"])
     assert cfg.recipe == recipe
-    assert (model.action_dim, model.action_horizon, model.ref_horizon) == (
-        spec.action_space.dim,
-        spec.chunk.action_horizon,
-        spec.chunk.ref_horizon,
-    )
+    assert (model.action_horizon, model.ref_horizon) == (spec.chunk.action_horizon, spec.chunk.ref_horizon)
+    # the benchmark's action dims, padded with zeros to pi0.5's 32 by the official recipes (VLABench unpadded)
+    padded = recipe in ("official", "libero", "libero_plus", "real", "agibot_g1")
+    assert model.action_dim == (32 if padded else spec.action_space.dim)
     assert model.image_keys == spec.features.image_features
     ray = from_dict(RayConfig, plain(cfg.ray), "ray")
     train.batch_layout(ray.num_workers)  # the global batch splits over the workers
@@ -157,6 +156,7 @@ def test_official_recipes_follow_the_paper(benchmark, steps):
     assert cfg.model.preset == "full" and model.llm.width == 2048 and model.vision.width == 1152
     assert model.freeze.llm and model.freeze.embedder and not model.freeze.vision
     assert model.conditioning.kind == "none" and model.init is None  # the user names the pi0.5 checkpoint
+    assert model.action_dim == (7 if benchmark == "vlabench" else 32)
     assert from_dict(RayConfig, plain(cfg.ray), "ray").use_gpu
 
 

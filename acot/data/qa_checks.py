@@ -94,10 +94,10 @@ def check_features(info: dict, frames: pd.DataFrame, spec: DatasetSpec) -> Itera
     if spec.features.env_state_keys and (
         env is None or tuple(env["shape"]) != (spec.features.env_state_dim,)
     ):
-        # a warning: only model.aux trains on it; every policy can still be trained and evaluated
+        # a warning: only a conditioning extension trains on it; every policy can still be trained and evaluated
         got = "missing" if env is None else f"shaped {tuple(env['shape'])}"
         msg = f"{got}, but the spec declares env_state_keys={list(spec.features.env_state_keys)} "
-        msg += f"({spec.features.env_state_dim} wide); model.aux=env_state cannot train on this dataset"
+        msg += f"({spec.features.env_state_dim} wide); the `sim` recipe (model.conditioning.kind=object_state) cannot train on this dataset"
         fix = "re-convert with the spec's features.env_state_keys / env_state_dim"
         yield Finding("warning", "features", msg, fix, feature=ENV_STATE)
     if ACTION not in frames:

@@ -200,15 +200,18 @@ def _destinations(key: str, ours: dict[str, torch.Tensor]) -> list[str] | None:
 
 
 @torch.no_grad()
-def init_from_pi05(model: nn.Module, path: str | Path, allow: Collection[str] = ()) -> Pi05LoadReport:
+def init_from_pi05(
+    model: nn.Module, path: str | Path, allow: Collection[str] = (), check_only: bool = False
+) -> Pi05LoadReport:
     """Copy a pi0.5 checkpoint (`model.safetensors` file or a directory holding one) into `model`.
 
     Strict by default: our parameters the checkpoint lacks raise unless `allow` has "missing", checkpoint keys
     with no destination unless "unexpected", shape mismatches (e.g. a different action_dim or image size)
-    unless "shape_mismatch" (ModelConfig.init_allow); nothing is written when it raises. The file is
+    unless "shape_mismatch" (ModelConfig.init_allow); nothing is written when it raises, nor with
+    ``check_only`` (the mapping from the file's header alone; the model may be on the meta device). The file is
     memory-mapped and read tensor by tensor. Skipped parameters keep their current initialisation.
     """
-    path = Path(path)
+    path = Path(path).expanduser()
     if path.is_dir():
         path = path / WEIGHTS_FILE
     if not path.is_file():
@@ -255,7 +258,7 @@ def init_from_pi05(model: nn.Module, path: str | Path, allow: Collection[str] = 
                 "Match the preset to pi0.5 (widths, depth, image_size, action_dim), or allow it explicitly: "
                 f"model.init_allow=[{','.join(refused)}] loads what matches."
             )
-        for raw, dsts in plan:
+        for raw, dsts in [] if check_only else plan:
             tensor = f.get_tensor(raw)
             for dst in dsts:
                 ours[dst].copy_(tensor.to(ours[dst].dtype))

@@ -16,7 +16,7 @@ Observation (numpy arrays, robosuite key names so files read like robomimic's):
                      "object" as in robomimic's datasets
     object_offsets [3 * MAX_OBJECTS]  position of each object the task moves minus the gripper's (world
                      frame, m; TaskSpec.object_keys), zeros in unused slots so every task has one width:
-                     the privileged target of the `sim` auxiliary loss (model.aux)
+                     the privileged training target of the `sim` recipe's conditioning (model.conditioning)
     object_positions [3 * MAX_OBJECTS]  the same objects' world positions (m), zeros in unused slots: the
                      second half of that target, which a fixed camera maps to pixels directly
 

@@ -92,6 +92,10 @@ def check_init(model: ModelConfig) -> None:
                 f"model.init={model.init}: no pi0.5 checkpoint there; give LeRobot's pi05 model.safetensors "
                 "or the directory holding it (docs/model.md)"
             )
+        from acot.model.weights import init_from_pi05
+
+        with torch.device("meta"):  # shapes only: the same refusal the workers would meet, before Ray
+            init_from_pi05(ACoTPolicy(model), path, model.init_allow, check_only=True)
         return
     frozen = [name for name in ("llm", "embedder") if getattr(model.freeze, name)]
     if frozen:
@@ -226,7 +230,10 @@ def clear_stale_run(job: TrainJob) -> bool:
         return False
     try:
         _check_resumable(read_checkpoint_config(latest), job.resolved_config(), latest)
-        return False
+        if int(latest.name.rsplit("_", 1)[-1]) < job.train.steps:
+            return False  # an interrupted run of this config: resume it
+        # a finished run asked to train again: under DVC an input the config does not name changed (the code)
+        log.warning("train.checkpoint.on_mismatch=restart: %s is a finished run; training afresh", latest)
     except ValueError as e:
         log.warning("train.checkpoint.on_mismatch=restart: %s; starting afresh", str(e).split(";")[0])
     for name in RUN_STATE:

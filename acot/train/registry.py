@@ -9,8 +9,11 @@ policy's model version with them, so the MLflow compare view puts success next t
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import re
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -71,7 +74,7 @@ def log_evaluation(
 
 def fetch_policy(uri: str, model_uri: str, cache: Path) -> tuple[Path, str]:
     """Download a registered policy (``models:/<name>/<version>`` or ``models:/<name>@<alias>``) into
-    ``cache/<name>/<version>`` (once). -> (the policy directory, the training run id)."""
+    ``cache/<name>/<version>-<digest of the store and run>`` (once). -> (the policy directory, the run id)."""
     from mlflow import MlflowClient
     from mlflow.artifacts import download_artifacts
     from mlflow.exceptions import MlflowException
@@ -88,15 +91,19 @@ def fetch_policy(uri: str, model_uri: str, cache: Path) -> tuple[Path, str]:
             version = client.get_model_version(name, match["version"])
     except MlflowException as e:
         raise ValueError(f"policy={model_uri}: not in the model registry of {uri} ({e.message})") from None
-    target = Path(cache) / name / str(version.version)
-    if not (target / "config.json").is_file():
-        target.mkdir(parents=True, exist_ok=True)
-        download_artifacts(
-            run_id=version.run_id, artifact_path="policy", dst_path=str(target), tracking_uri=uri
-        )
-        nested = target / "policy"  # download_artifacts keeps the artifact's own directory name
-        if nested.is_dir():
-            for item in nested.iterdir():
-                item.rename(target / item.name)
-            nested.rmdir()
+    # keyed by the store and the run too: two projects' mlflow.db both have an acot-sim version 1
+    key = hashlib.sha256(f"{uri}\n{version.run_id}".encode()).hexdigest()[:12]
+    target = Path(cache) / name / f"{version.version}-{key}"
+    if not target.is_dir():  # downloaded beside it, then moved in whole: a partial download never counts
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+            try:
+                download_artifacts(
+                    run_id=version.run_id, artifact_path="policy", dst_path=tmp, tracking_uri=uri
+                )
+            except MlflowException as e:
+                raise ValueError(
+                    f"policy={model_uri}: its artifacts could not be downloaded ({e.message})"
+                ) from None
+            os.replace(Path(tmp) / "policy", target)  # download_artifacts keeps the artifact's directory name
     return target, version.run_id

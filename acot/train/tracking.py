@@ -127,6 +127,7 @@ def pipeline_run(uri: str, experiment: str, key: str, name: str, tags: Mapping[s
     if found:
         return found[0].info.run_id
     run = client.create_run(exp, run_name=name, tags={**tags, PIPELINE_KEY: key, "stage": "pipeline"})
+    client.set_terminated(run.info.run_id)  # a grouping run: its stages nest under it and carry the results
     return run.info.run_id
 
 
@@ -153,7 +154,10 @@ def system_metrics(uri: str, run_id: str, interval_s: float = 10.0):
         from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
     except ImportError:
         return None
-    monitor = SystemMetricsMonitor(run_id, sampling_interval=interval_s, tracking_uri=uri)
+    # resume_logging: a resumed run's system/* series continue after their last step instead of overlapping
+    monitor = SystemMetricsMonitor(
+        run_id, sampling_interval=interval_s, resume_logging=True, tracking_uri=uri
+    )
     monitor.start()
     return monitor
 

@@ -7,6 +7,7 @@
 # `acot train` refuses a frozen LLM without it. The benchmark recipes below set the step counts.
 model:
   preset: full
+  action_dim: 32           # actions padded with zero dims to pi0.5's 32, whose action projections then load
 ray:
   use_gpu: true            # one GPU per worker; set ray.num_workers to the GPUs you have
   parallel: fsdp2

@@ -275,7 +275,7 @@ def test_declared_environment_state_that_is_missing_warns(clean_root):
     report = validate_dataset(clean_root, with_env, progress=False)
     (finding,) = only(report, "features")
     assert report.ok and finding.severity == "warning" and finding.feature == "observation.environment_state"
-    assert "model.aux" in finding.message
+    assert "model.conditioning.kind=object_state" in finding.message  # names what cannot train on it
 
 
 def test_action_dim_mismatch(tmp_path):

@@ -51,7 +51,8 @@ def test_agibot_g1_composes_into_spec_model_and_safety():
     assert (space.kind, space.dim, space.gripper_index) == ("absolute_joint", 16, 7)
     assert space.low[7] == space.low[15] == 0.0 and space.high[15] == 1.0
     model = model_config(cfg, spec, 16)
-    assert (model.action_dim, model.action_horizon, model.state_mode) == (16, 30, "continuous")
+    # the benchmark's 16 dims, padded with zeros to pi0.5's 32 by the real-robot (official) recipe
+    assert (model.action_dim, model.action_horizon, model.state_mode) == (32, 30, "continuous")
     assert model.image_keys == spec.features.image_features and len(model.image_keys) == 3
     _, safety = policy_settings(cfg)
     assert len(safety.low) == len(safety.high) == 16 and safety.gripper_index == 7

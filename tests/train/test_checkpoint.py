@@ -103,7 +103,8 @@ def test_resume_refuses_a_different_configuration(trained):
 
 def test_a_changed_configuration_restarts_the_run_where_asked(trained, tmp_path):
     """train.checkpoint.on_mismatch=restart (the DVC stage's): another config's checkpoints, history and MLflow
-    record are cleared so the run starts afresh; the same config is left alone, and refuse stays the default."""
+    record are cleared so the run starts afresh, and so are a finished run's (DVC asks again only when an input
+    changed, the code included); an unfinished run of the same config is resumed; refuse stays the default."""
     import dataclasses
     import shutil
 
@@ -117,10 +118,15 @@ def test_a_changed_configuration_restarts_the_run_where_asked(trained, tmp_path)
     assert not clear_stale_run(same)  # on_mismatch=refuse: never touches the directory
     restart = dataclasses.replace(same.train.checkpoint, on_mismatch="restart")
     same = dataclasses.replace(same, train=dataclasses.replace(same.train, checkpoint=restart))
-    assert not clear_stale_run(same) and latest_checkpoint(run / "checkpoints") is not None  # same config
+    longer = dataclasses.replace(same, train=dataclasses.replace(same.train, steps=same.train.steps + 3))
+    assert not clear_stale_run(longer) and latest_checkpoint(run / "checkpoints") is not None  # to resume
     changed = dataclasses.replace(same, train=dataclasses.replace(same.train, seed=5))
     assert clear_stale_run(changed)
     assert latest_checkpoint(run / "checkpoints") is None
     assert not (run / "mlflow_run.json").exists() and not (run / "history.jsonl").exists()
     state, counters = build_state(changed, Dist())  # now a fresh run of the new config
     assert state.step == 0 and counters["resumes"] == 0
+    finished = tmp_path / "finished"
+    shutil.copytree(trained.run_dir, finished)
+    assert clear_stale_run(dataclasses.replace(same, run_dir=finished))  # same config, trained to the end
+    assert latest_checkpoint(finished / "checkpoints") is None
