@@ -175,6 +175,9 @@ def test_a_queued_grid_of_experiments_runs_and_compares(project):
         if "Queued" not in status and "Running" not in status:
             break
         assert time.time() < deadline, status
+        if "Running" not in status and "0 active" in status:
+            # DVC's worker can exit between two tasks, leaving the next one queued: start one again
+            _run(["dvc", "queue", "start", "-j", "1"], work, env)
         time.sleep(5)
     assert status.count("Success") == 2, status
     table = _run(["dvc", "exp", "show", "--csv"], work, env)
