@@ -10,14 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from acot.configs import from_dict
-from acot.data.spec import DatasetSpec
-from acot.data.stats import compute_stats, lerobot_episode_source, load_stats, save_stats
 from acot.model.config import ConditioningConfig, model_config_from_dict
 from acot.model.weights import load_policy, save_policy
 from acot.train import data as D
-from tests.data.lerobot_fixtures import make_lerobot_dataset
-from tests.train.conftest import MODEL, SPEC
+from tests.train.conftest import MODEL, env_state_dataset
 
 module_spec = importlib.util.spec_from_file_location(
     "env_state_error", Path(__file__).resolve().parents[2] / "scripts" / "diagnostics" / "env_state_error.py"
@@ -29,11 +25,7 @@ module_spec.loader.exec_module(env_state_error)
 def test_rmse_per_task_and_dimension_matches_a_direct_computation(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf"))
     torch.manual_seed(0)
-    features = {**SPEC["features"], "env_state_keys": ["object"], "env_state_dim": 3}
-    spec = from_dict(DatasetSpec, {**SPEC, "features": features})
-    root = make_lerobot_dataset(tmp_path / "data", spec, num_episodes=4, length=12)
-    save_stats(compute_stats(lerobot_episode_source(root, spec.chunk)), tmp_path / "stats.json")
-    stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
+    spec, root, stats = env_state_dataset(tmp_path, length=12)
     cfg = dataclasses.replace(
         model_config_from_dict(MODEL), conditioning=ConditioningConfig(kind="object_state", env_state_dim=3)
     )

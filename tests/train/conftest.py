@@ -62,6 +62,17 @@ def dataset(tmp_path_factory, spec) -> tuple[Path, Path]:
     return root, stats
 
 
+def env_state_dataset(base: Path, length: int) -> tuple[DatasetSpec, Path, dict]:
+    """The tiny dataset with a 3-wide observation.environment_state (what `object_state` trains on), under
+    ``base``: (its spec, the LeRobot root, its statistics as plain lists, TrainJob's norm_stats)."""
+    features = {**SPEC["features"], "env_state_keys": ["object"], "env_state_dim": 3}
+    spec = from_dict(DatasetSpec, {**SPEC, "features": features})
+    root = make_lerobot_dataset(base / "data", spec, num_episodes=4, length=length)
+    save_stats(compute_stats(lerobot_episode_source(root, spec.chunk)), base / "stats.json")
+    stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(base / "stats.json").items()}
+    return spec, root, stats
+
+
 def train_config(**overrides) -> TrainConfig:
     merged = {**TRAIN, **overrides}
     return from_dict(TrainConfig, merged, "train")

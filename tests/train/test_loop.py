@@ -44,17 +44,12 @@ def test_environment_state_conditioning_trains_and_is_reported(tmp_path, spec):
 
     from acot.configs import from_dict
     from acot.data.spec import DatasetSpec, FeatureMap
-    from acot.data.stats import compute_stats, lerobot_episode_source, load_stats, save_stats
     from acot.model.config import ConditioningConfig, model_config_from_dict
     from acot.train.loop import TrainJob
     from tests.data.lerobot_fixtures import make_lerobot_dataset
-    from tests.train.conftest import MODEL, SPEC, train_config
+    from tests.train.conftest import MODEL, SPEC, env_state_dataset, train_config
 
-    features = {**SPEC["features"], "env_state_keys": ["object"], "env_state_dim": 3}
-    env_spec = from_dict(DatasetSpec, {**SPEC, "features": features})
-    root = make_lerobot_dataset(tmp_path / "data", env_spec, num_episodes=4, length=30)
-    save_stats(compute_stats(lerobot_episode_source(root, env_spec.chunk)), tmp_path / "stats.json")
-    stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
+    env_spec, root, stats = env_state_dataset(tmp_path, length=30)
     model = dataclasses.replace(
         model_config_from_dict(MODEL), conditioning=ConditioningConfig(kind="object_state", env_state_dim=3)
     )
@@ -87,19 +82,11 @@ def test_the_sim_recipes_feeds_resume_to_the_uninterrupted_result(tmp_path, spec
     run's loss."""
     import dataclasses
 
-    from acot.configs import from_dict
-    from acot.data.spec import DatasetSpec
-    from acot.data.stats import compute_stats, lerobot_episode_source, load_stats, save_stats
     from acot.model.config import ConditioningConfig, model_config_from_dict
     from acot.train.loop import TrainJob
-    from tests.data.lerobot_fixtures import make_lerobot_dataset
-    from tests.train.conftest import MODEL, SPEC, train_config
+    from tests.train.conftest import MODEL, env_state_dataset, train_config
 
-    features = {**SPEC["features"], "env_state_keys": ["object"], "env_state_dim": 3}
-    env_spec = from_dict(DatasetSpec, {**SPEC, "features": features})
-    root = make_lerobot_dataset(tmp_path / "data", env_spec, num_episodes=4, length=30)
-    save_stats(compute_stats(lerobot_episode_source(root, env_spec.chunk)), tmp_path / "stats.json")
-    stats = {k: {n: v.tolist() for n, v in e.items()} for k, e in load_stats(tmp_path / "stats.json").items()}
+    env_spec, root, stats = env_state_dataset(tmp_path, length=30)
     model = dataclasses.replace(
         model_config_from_dict(MODEL),
         conditioning=ConditioningConfig(kind="object_state", env_state_dim=3, feed_noise=0.4, keypoints=4),
