@@ -4,6 +4,7 @@
 #               sampling, init (default: the benchmark's own recipe; `recipe=sim_plain` picks another)
 #   model/      model presets (acot/model/presets.py): `model=full` swaps the recipe's preset
 #   rollout/, serve/   how the benchmark is evaluated and served (default: the benchmark's own file)
+#   sweep/      search spaces of `acot sweep` (none unless `sweep=<space>`; schema: acot/sweep/config.py)
 # Every field of the typed configs (pipelines/schema.py) takes its plain path on the command line, e.g.
 # `model.variant=iar model.iar.kv_downsample_ratio=4 train.optim.lr=3e-4`; unset leaves (`???`) take the
 # dataclass default (acot/.../config.py) or the model preset's value. Paths are relative to the cwd.
@@ -14,6 +15,7 @@ defaults:
   - model: null
   - rollout: ${benchmark}
   - serve: ${benchmark}
+  - sweep: null
   - _self_
 
 # Inputs and outputs of the command being run (each command documents which it needs).
@@ -66,7 +68,7 @@ reporting:
   videos: reports/rollout/${benchmark.name}/policy/videos
 
 runs:                   # `acot runs`: which runs of the benchmark's experiment are compared
-  stage: train          # train | rollout | openloop | pipeline
+  stage: train          # train | rollout | openloop | pipeline | sweep | trial (a sweep's trials)
   max_results: 100
 
 # Open-loop evaluation on held-out episodes (`acot openloop`). Schema: acot.eval.openloop.OpenLoopConfig.

@@ -56,6 +56,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "pipelines.runs",
         "compare a benchmark's MLflow runs: params that differ, success, losses, wall time",
     ),
+    "sweep": (
+        "pipelines.sweep",
+        "an Optuna study on Ray: trials train + evaluate, pruned from rank 0, resumable; MLflow, report",
+    ),
 }
 
 CONFIG_DIR = Path(os.environ.get("ACOT_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
@@ -84,7 +88,10 @@ def compose(overrides: list[str]):
                 raise
             raise ConfigCompositionException(f"{e}\n{hint}") from None
     with open_dict(cfg):
-        cfg.recipe = str(cfg.hydra.runtime.choices.get("recipe"))
+        choices = cfg.hydra.runtime.choices
+        cfg.recipe = str(choices.get("recipe"))
+        if cfg.get("sweep") is not None and "space" not in cfg.sweep:
+            cfg.sweep.space = str(choices.get("sweep"))
         del cfg["hydra"]
     return cfg
 
@@ -142,20 +149,23 @@ def file_overrides(arg: str) -> list[str]:
     def leaves(node, prefix: str = "") -> list[str]:
         if isinstance(node, dict) and node:
             return [o for key, value in node.items() for o in leaves(value, f"{prefix}{key}.")]
-        return [] if node is None or node == {} else [f"{prefix[:-1]}={_hydra_value(node)}"]
+        return [] if node is None or node == {} else [f"{prefix[:-1]}={hydra_value(node)}"]
 
     return leaves(data)
 
 
-def _hydra_value(value) -> str:
+def hydra_value(value) -> str:
+    """A Python value as Hydra's override grammar writes it."""
+    if value is None:
+        return "null"
     if isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, int | float):
         return repr(value)
     if isinstance(value, list | tuple):
-        return "[" + ",".join(_hydra_value(v) for v in value) + "]"
+        return "[" + ",".join(hydra_value(v) for v in value) + "]"
     if isinstance(value, dict):
-        return "{" + ",".join(f"{k}:{_hydra_value(v)}" for k, v in value.items()) + "}"
+        return "{" + ",".join(f"{k}:{hydra_value(v)}" for k, v in value.items()) + "}"
     return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
@@ -167,7 +177,7 @@ RAW_STRING_KEYS = ("filter", "sort")
 def _raw_string(override: str) -> str:
     key, sep, value = override.partition("=")
     if key in RAW_STRING_KEYS and sep and not (value.startswith(("'", '"')) and value.endswith(value[0])):
-        return f"{key}={_hydra_value(value)}"
+        return f"{key}={hydra_value(value)}"
     return override
 
 
@@ -200,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         overrides = [o for arg in overrides for o in (file_overrides(arg) if arg.startswith("@") else [arg])]
         overrides = [_raw_string(o) for o in overrides]
-        if "--help" in overrides or "-h" in overrides:
+        raw = getattr(module, "RAW_ARGS", False)  # its own options (argparse): --help is theirs
+        if not raw and ("--help" in overrides or "-h" in overrides):
             from omegaconf import OmegaConf
 
             overrides = [o for o in overrides if o not in ("--help", "-h")]
@@ -210,7 +221,10 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(OmegaConf.to_yaml(compose(overrides)))
             return 0
-        result = module.main(compose(overrides))
+        if hasattr(module, "run_overrides"):  # a command that composes per task (sweep: one config a trial)
+            result = module.run_overrides(overrides)
+        else:
+            result = module.main(compose(overrides))
         return int(result or 0)
     except ValueError as e:  # user-facing errors: a message, not a traceback
         if os.environ.get("ACOT_DEBUG"):

@@ -33,6 +33,13 @@ log = logging.getLogger(__name__)
 SCALARS = ("mse", "chunk_start_l2", "gripper_accuracy")
 
 
+def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
+    """The scalars of an open-loop evaluation, as MLflow and a sweep's objectives name them."""
+    flat = {k: metrics[k] for k in SCALARS if metrics[k] is not None}  # no gripper: accuracy is None
+    flat.update({f"mse/{i}": v for i, v in enumerate(metrics["mse_per_dim"])})
+    return flat
+
+
 def _log_mlflow(
     cfg: DictConfig, output: Path, name: str, settings: dict, metrics: dict, training: tuple[str, str] | None
 ) -> None:
@@ -53,8 +60,7 @@ def _log_mlflow(
         uri, tracking.experiment, record_dir, name, settings, tags, parent_run(cfg, tracking, tags)
     )
     client = MlflowClient(uri)
-    flat = {k: metrics[k] for k in SCALARS if metrics[k] is not None}  # no gripper: accuracy is None
-    flat.update({f"mse/{i}": v for i, v in enumerate(metrics["mse_per_dim"])})
+    flat = flat_metrics(metrics)
     for key, value in flat.items():
         client.log_metric(run_id, key, float(value))
     if training is not None:
@@ -76,6 +82,12 @@ def _training_config(cfg: DictConfig, policy_dir: Path) -> TrainConfig:
 
 
 def main(cfg: DictConfig) -> int:
+    evaluate(cfg)
+    return 0
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Score the policy on held-out episodes -> the metrics written to `output`."""
     spec = dataset_spec(cfg)
     openloop = from_dict(OpenLoopConfig, plain(cfg.openloop), "openloop")
     policy_dir, training = resolve_policy(cfg, example="runs/agibot_g1/policy")
@@ -112,4 +124,4 @@ def main(cfg: DictConfig) -> int:
         metrics["chunk_start_l2"],
         "n/a" if grip is None else f"{grip:.1%}",
     )
-    return 0
+    return metrics

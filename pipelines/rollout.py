@@ -59,6 +59,19 @@ def success_chart(metrics: dict[str, Any], title: str, path: Path) -> Path:
     return path
 
 
+def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
+    """The scalars of a rollout's metrics, as MLflow and a sweep's objectives name them."""
+    flat = {
+        k: metrics[k] for k in ("success_rate", "mean_task_success", "mean_episode_length", "budget_used")
+    }
+    flat["success_lower95"] = metrics["success_ci95"][0]  # the Wilson 95% lower bound
+    flat.update({f"success/{t}": m["success_rate"] for t, m in metrics["per_task"].items()})
+    for key in ("p50", "p95"):
+        if key in metrics["policy_latency_ms"]:
+            flat[f"policy_latency_ms/{key}"] = metrics["policy_latency_ms"][key]
+    return flat
+
+
 def _log_mlflow(
     cfg: DictConfig,
     run_dir: Path,
@@ -84,14 +97,7 @@ def _log_mlflow(
         uri, tracking.experiment, record_dir, name, settings, tags, parent_run(cfg, tracking, tags)
     )
     client = MlflowClient(uri)
-    flat = {
-        k: metrics[k] for k in ("success_rate", "mean_task_success", "mean_episode_length", "budget_used")
-    }
-    flat["success_lower95"] = metrics["success_ci95"][0]
-    flat.update({f"success/{t}": m["success_rate"] for t, m in metrics["per_task"].items()})
-    for key in ("p50", "p95"):
-        if key in metrics["policy_latency_ms"]:
-            flat[f"policy_latency_ms/{key}"] = metrics["policy_latency_ms"][key]
+    flat = flat_metrics(metrics)
     for key, value in flat.items():
         client.log_metric(run_id, key, float(value))
     if training is not None:
@@ -130,6 +136,12 @@ def _server_fingerprint(url: str, spec) -> dict[str, Any]:
 
 
 def main(cfg: DictConfig) -> int:
+    evaluate(cfg)
+    return 0
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Roll the policy out -> the metrics written to `output` (a sweep trial calls this on its own Ray)."""
     spec = dataset_spec(cfg)
     settings = plain(cfg.rollout)
     env, run_dir = settings.pop("env", None), Path(settings.pop("dir"))
@@ -179,10 +191,15 @@ def main(cfg: DictConfig) -> int:
         rollout.method,
     )
 
+    started = False
     if rollout.workers > 0:
         import ray
 
-        ray.init(address="local", num_cpus=max(rollout.workers, os.cpu_count() or 1), include_dashboard=False)
+        if not ray.is_initialized():  # a caller (a sweep trial) may run us on its own Ray
+            ray.init(
+                address="local", num_cpus=max(rollout.workers, os.cpu_count() or 1), include_dashboard=False
+            )
+            started = True
     try:
         results = run_rollouts(
             suite,
@@ -195,7 +212,7 @@ def main(cfg: DictConfig) -> int:
             video_key=spec.features.image_features[0],
         )
     finally:
-        if rollout.workers > 0:
+        if started:
             ray.shutdown()
     metrics = {"benchmark": spec.name, "suite": suite.name, "method": rollout.method, **summarize(results)}
     write_json(output, metrics)
@@ -206,4 +223,4 @@ def main(cfg: DictConfig) -> int:
     log.info(
         "success %.1f%% over %d episodes (%s)", 100 * metrics["success_rate"], metrics["episodes"], per_task
     )
-    return 0
+    return metrics

@@ -35,6 +35,9 @@ def comparison(runs):
             "wall_s": ((runs["end_time"] - runs["start_time"]).dt.total_seconds()).round(0),
         }
     )
+    if "tags.optuna.state" in runs:  # sweep trials (runs.stage=trial): COMPLETE / PRUNED / FAIL
+        table["trial"] = runs["tags.optuna.trial"]
+        table["state"] = runs["tags.optuna.state"]
     params = [c for c in runs.columns if c.startswith("params.")]
     differ = [c for c in params if runs[c].astype(str).nunique(dropna=False) > 1]
     for column in sorted(differ):

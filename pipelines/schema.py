@@ -95,6 +95,9 @@ class RootSchema:
     policy: Any = _leaf(None)
     repo_id: Any = _leaf(None)
     runs: Any = _leaf()
+    sweep: Any = _leaf(
+        None
+    )  # configs/sweep/<space>.yaml when `sweep=<space>` (acot sweep); schema: SweepConfig
     reporting: Any = _leaf()
     filter: Any = _leaf(None)  # acot runs: an MLflow search filter
     sort: Any = _leaf(None)  # acot runs: an MLflow order_by clause
@@ -104,7 +107,13 @@ def register() -> None:
     """Store the schema as ``schema`` (idempotent: the ConfigStore keeps the last node of a name)."""
     from hydra.core.config_store import ConfigStore
 
-    ConfigStore.instance().store(name="schema", node=RootSchema)
+    from acot.sweep.config import SweepConfig
+
+    store = ConfigStore.instance()
+    store.store(name="schema", node=RootSchema)
+    # every configs/sweep/<space>.yaml starts from this (`defaults: [schema, _self_]`): each SweepConfig field
+    # takes its plain path, `sweep.n_trials=20`
+    store.store(group="sweep", name="schema", node=mirror(SweepConfig))
 
 
 def strip_unset(value: Any) -> Any:

@@ -25,7 +25,8 @@ from acot.data.stats import load_stats
 from acot.jsonio import write_json
 from acot.train.config import RayConfig, TrackingConfig, TrainConfig
 from acot.train.data import EXTRA_FEATURES, check_extras
-from acot.train.loop import INIT_REPORT, TrainJob, check_init, clear_stale_run
+from acot.train.loop import INIT_REPORT, TrainJob, check_init
+from acot.train.resume import clear_stale_run
 from pipelines.common import dataset_spec, model_config, plain, required_path, weights_digest
 from pipelines.tracking import parent_run, run_tags, tracking_config
 
@@ -89,6 +90,13 @@ def build_job(cfg: DictConfig) -> tuple[TrainJob, RayConfig, TrackingConfig]:
 
 
 def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+def run(cfg: DictConfig, pruning=None) -> dict:
+    """Train (resuming where the run directory has checkpoints) -> the run's metrics.json content. With a
+    ``pruning`` hook (acot.train.loop.PruningHook, e.g. a sweep trial's pruner) the run may stop early: then
+    ``pruned_at_step`` is set, nothing is exported or registered and the MLflow run ends KILLED."""
     from acot.model.policy import ACoTPolicy
     from acot.model.weights import save_policy
     from acot.train import tracking as T
@@ -111,7 +119,7 @@ def main(cfg: DictConfig) -> None:
         tags,
         parent_run(cfg, tracking, tags),
     )
-    job = TrainJob(**{**job.__dict__, "mlflow_run_id": run_id})
+    job = TrainJob(**{**job.__dict__, "mlflow_run_id": run_id, "pruning": pruning})
     start = time.perf_counter()
     monitor = None
     if tracking.system_metrics is not None:
@@ -125,6 +133,8 @@ def main(cfg: DictConfig) -> None:
         if monitor is not None:
             monitor.finish()
     wall = time.perf_counter() - start
+    if result.get("pruned_at_step") is not None:
+        return _pruned(cfg, run_dir, result, wall, run_id, tracking)
 
     # Export from the final checkpoint (full, unsharded weights), whatever parallelism trained it.
     checkpoint = latest_checkpoint(run_dir / "checkpoints")
@@ -145,6 +155,7 @@ def main(cfg: DictConfig) -> None:
         "num_workers": ray_cfg.num_workers,
         "mlflow_run_id": run_id,
         "init": _init_summary(run_dir),  # the pi0.5 mapping report (model.init), else None
+        "pruned_at_step": None,
     }
     write_json(run_dir / "metrics.json", metrics)
     if cfg.get("report"):
@@ -175,3 +186,25 @@ def main(cfg: DictConfig) -> None:
         result["resumes"],
         run_dir / "policy",
     )
+    return metrics
+
+
+def _pruned(cfg: DictConfig, run_dir: Path, result: dict, wall: float, run_id: str, tracking) -> dict:
+    """A run its pruning hook stopped: its metrics (no policy is exported) and a KILLED MLflow run."""
+    from acot.train import tracking as T
+
+    metrics = {
+        "final_step": result["step"],
+        "pruned_at_step": result["pruned_at_step"],
+        **{k: result.get(k) for k in ("loss", "action_flow", "ear_flow", "samples_per_s")},
+        "resumes": result["resumes"],
+        "train_seconds": result["train_seconds"],
+        "wall_seconds": wall,
+        "mlflow_run_id": run_id,
+    }
+    write_json(run_dir / "metrics.json", metrics)
+    if cfg.get("report"):
+        write_json(Path(cfg.report), metrics)
+    T.finish_run(tracking.tracking_uri, run_id, [(None, run_dir / "metrics.json")], status="KILLED")
+    log.info("pruned at step %d after %.0fs", result["step"], wall)
+    return metrics

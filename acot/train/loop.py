@@ -8,9 +8,10 @@ same command runs again), then steps until ``train.steps``: one ``train_step`` p
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
+import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,10 +29,11 @@ from acot.model.config import ModelConfig, model_config_to_dict
 from acot.model.freeze import cast_frozen
 from acot.model.policy import ACoTPolicy
 from acot.train import data as D
-from acot.train.checkpoint import latest_checkpoint, load_checkpoint, read_checkpoint_config, save_checkpoint
+from acot.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from acot.train.config import BatchLayout, TrainConfig
 from acot.train.ema import EMA
 from acot.train.frame_cache import cache_bytes, open_frame_cache
+from acot.train.resume import INIT_REPORT, check_resumable
 from acot.train.schedule import build_scheduler
 from acot.train.step import LOSS_KEYS, FlowLoss, TrainState, to_device, train_step
 from acot.train.tracking import HistorySink, MetricSink, MlflowSink
@@ -39,9 +41,9 @@ from acot.train.validation import validation_metrics
 
 log = logging.getLogger(__name__)
 RESULT_FILE = "train_result.json"
-INIT_REPORT = "init_report.json"  # the pi0.5 mapping report of model.init, written by rank 0
-# Config fields that may change between a run and its resumption (they do not change what is learned).
-RESUMABLE = ("steps", "fail_at_step", "log_every", "eval_every", "checkpoint", "data.loader_workers")
+# Called on rank 0 with (step, validation row) after each validation; True stops the run early (every rank
+# stops at that step). A sweep's pruner is one (acot/sweep/pruning.py); the loop knows nothing of Optuna.
+PruningHook = Callable[[int, dict[str, float]], bool]
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,7 @@ class TrainJob:
     parallel: str = "ddp"
     mlflow_uri: str | None = None
     mlflow_run_id: str | None = None
+    pruning: PruningHook | None = None
 
     def resolved_config(self) -> dict[str, Any]:
         return {
@@ -81,6 +84,10 @@ class Dist:
 
 class InjectedFault(RuntimeError):
     """Raised by ``train.fail_at_step`` to exercise restart-and-resume."""
+
+
+class NonFiniteLoss(RuntimeError):
+    """The training loss became NaN or infinite: the run has diverged (a restart would replay it)."""
 
 
 def check_init(model: ModelConfig) -> None:
@@ -116,13 +123,17 @@ def train(job: TrainJob, env: Dist) -> dict[str, Any]:
         _emit(sinks, {f"init/{k}": float(v) for k, v in counters["init"].items()}, 0)
     autocast = torch.bfloat16 if _use_bf16(cfg, env) else None
     meter, start_step, t_start = _Meter(), state.step, time.perf_counter()
-    batches = iter(train_data)
+    batches, pruned_at = iter(train_data), None
     while state.step < cfg.steps:
         _maybe_fail(cfg, env, state.step, run_dir)
         t0 = time.perf_counter()
         micro = [to_device(next(batches), env.device) for _ in range(layout.accumulation)]
         t1 = time.perf_counter()
         metrics = train_step(state, micro, clip_grad_norm=cfg.optim.clip_grad_norm, autocast_dtype=autocast)
+        if not math.isfinite(metrics["loss"]):
+            raise NonFiniteLoss(
+                f"loss {metrics['loss']} at step {state.step}: the run diverged (lower train.optim.lr?)"
+            )
         meter.add(metrics, wait=t1 - t0, busy=time.perf_counter() - t0)
         counters["samples"] += layout.global_batch
         step = state.step
@@ -133,7 +144,12 @@ def train(job: TrainJob, env: Dist) -> dict[str, Any]:
                 log.info(_progress(step, cfg.steps, row))
             meter = _Meter()
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            _emit(sinks, _validate(state, job, val_batches, env, autocast), step)
+            val = _validate(state, job, val_batches, env, autocast)
+            _emit(sinks, val, step)
+            if job.pruning is not None and step < cfg.steps and _pruned(job.pruning, step, val, env):
+                pruned_at = step
+                counters["train_seconds"] += time.perf_counter() - t_start
+                break
         if step % cfg.checkpoint.every == 0 or step == cfg.steps:
             counters["train_seconds"] += time.perf_counter() - t_start
             t_start = time.perf_counter()
@@ -147,6 +163,7 @@ def train(job: TrainJob, env: Dist) -> dict[str, Any]:
         "train_seconds": counters["train_seconds"],
         "steps_this_attempt": trained,
         "init": counters.get("init"),
+        "pruned_at_step": pruned_at,
     }
     if env.rank == 0:
         write_json(run_dir / RESULT_FILE, result)  # the driver reads it after the workers exit
@@ -194,7 +211,7 @@ def build_state(job: TrainJob, env: Dist) -> tuple[TrainState, dict[str, Any]]:
     state = TrainState(policy, loss_fn, optimizer, scheduler, ema)
     if latest is not None:
         saved = load_checkpoint(latest, policy=policy, optimizer=optimizer, scheduler=scheduler, ema=ema)
-        _check_resumable(saved["config"], job.resolved_config(), latest)
+        check_resumable(saved["config"], job.resolved_config(), latest)
         state.step = saved["step"]
         counters = {**saved["counters"], "resumes": saved["counters"]["resumes"] + 1}
         if env.rank == 0:
@@ -214,39 +231,6 @@ def _init_from_pi05(policy: ACoTPolicy, job: TrainJob, env: Dist) -> dict[str, i
     return report.as_dict()["counts"]
 
 
-# what a training run leaves in its directory besides the exported policy (cleared by a restart)
-RUN_STATE = ("checkpoints", "ray", "history.jsonl", "train_result.json", INIT_REPORT, "mlflow_run.json")
-
-
-def clear_stale_run(job: TrainJob) -> bool:
-    """With train.checkpoint.on_mismatch=restart: if the run directory's checkpoints belong to another
-    configuration, remove the directory's training state (checkpoints, history, the MLflow run record, ...) so
-    the run starts afresh. -> whether it did. Called by the driver before anything else touches the run."""
-    import shutil
-
-    run_dir = Path(job.run_dir)
-    latest = latest_checkpoint(run_dir / "checkpoints")
-    if job.train.checkpoint.on_mismatch != "restart" or latest is None:
-        return False
-    try:
-        _check_resumable(read_checkpoint_config(latest), job.resolved_config(), latest)
-        if int(latest.name.rsplit("_", 1)[-1]) < job.train.steps:
-            return False  # an interrupted run of this config: resume it
-        # a finished run asked to train again: under DVC an input the config does not name changed (the code)
-        log.warning("train.checkpoint.on_mismatch=restart: %s is a finished run; training afresh", latest)
-    except ValueError as e:
-        log.warning("train.checkpoint.on_mismatch=restart: %s; starting afresh", str(e).split(";")[0])
-    for name in RUN_STATE:
-        path = run_dir / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink(missing_ok=True)
-    for marker in run_dir.glob("fault_injected_at_*"):
-        marker.unlink()
-    return True
-
-
 def _fully_shard(policy: ACoTPolicy, loss_fn: torch.nn.Module) -> torch.nn.Module:
     """FSDP2: shard every repeated block that runs through its own forward (SigLIP layers; Gemma layers are
     driven piecewise by the shared-attention decoder, so they stay in the root unit), then the policy."""
@@ -261,33 +245,6 @@ def _fully_shard(policy: ACoTPolicy, loss_fn: torch.nn.Module) -> torch.nn.Modul
     for method in ("compute_loss", "sample_actions"):
         register_fsdp_forward_method(policy, method)
     return loss_fn
-
-
-def _check_resumable(saved: dict, current: dict, path: Path) -> None:
-    def strip(c: dict) -> dict:
-        c = json.loads(json.dumps(c))
-        for key in RESUMABLE:
-            parent, _, leaf = ("train." + key).rpartition(".")
-            node = c
-            for part in parent.split("."):
-                node = node.get(part, {})
-            node.pop(leaf, None)
-        return c
-
-    if strip(saved) != strip(current):
-        diff = _diff(strip(saved), strip(current))
-        raise ValueError(
-            f"{path} was written by a different configuration ({diff}); resuming would mix two experiments. "
-            "Use a new output= directory, or delete its checkpoints/ to start over."
-        )
-
-
-def _diff(a: Any, b: Any, path: str = "") -> str:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in sorted(set(a) | set(b)):
-            if a.get(key) != b.get(key):
-                return _diff(a.get(key), b.get(key), f"{path}.{key}" if path else key)
-    return f"{path}: {a!r} -> {b!r}"
 
 
 def build_data(job: TrainJob, env: Dist, layout: BatchLayout, start_step: int):
@@ -415,6 +372,16 @@ def _validate(state: TrainState, job: TrainJob, batches: list[dict], env: Dist, 
             return validation_metrics(model, batches, job.spec, _normalizer(job), job.train, autocast)
     finally:
         model.train()
+
+
+def _pruned(hook: PruningHook, step: int, metrics: dict[str, float], env: Dist) -> bool:
+    """Rank 0 asks the hook; every rank gets its answer, so the worker group stops at the same step."""
+    decision = torch.zeros(1, device=env.device)
+    if env.rank == 0:
+        decision[0] = float(hook(step, metrics))
+    if dist.is_initialized() and env.world_size > 1:
+        dist.broadcast(decision, src=0)
+    return bool(decision.item())
 
 
 def _maybe_fail(cfg: TrainConfig, env: Dist, step: int, run_dir: Path) -> None:

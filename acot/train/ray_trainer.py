@@ -61,6 +61,7 @@ def runtime_env() -> dict[str, Any]:
         "MLFLOW_TRACKING_URI",
         "MLFLOW_DISABLE_TELEMETRY",
         "MUJOCO_GL",
+        "ACOT_CONFIG_DIR",  # a sweep's trials compose their configs in Ray workers
     )
     return {
         "env_vars": {k: os.environ[k] for k in keep if k in os.environ},

@@ -100,6 +100,8 @@ def start_run(
         saved = json.loads(record.read_text())
         if saved.get("tracking_uri") == uri:
             client.update_run(saved["run_id"], status="RUNNING")
+            if parent_run_id:  # resumed under a new parent (a sweep trial's next attempt): nest it there now
+                client.set_tag(saved["run_id"], "mlflow.parentRunId", parent_run_id)
             return saved["run_id"]
     tags = {**tags, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {})}
     run = client.create_run(experiment_id(client, experiment), run_name=run_name, tags=tags)

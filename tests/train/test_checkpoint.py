@@ -109,7 +109,7 @@ def test_a_changed_configuration_restarts_the_run_where_asked(trained, tmp_path)
     import shutil
 
     from acot.train.checkpoint import latest_checkpoint
-    from acot.train.loop import clear_stale_run
+    from acot.train.resume import clear_stale_run
 
     run = tmp_path / "run"
     shutil.copytree(trained.run_dir, run)

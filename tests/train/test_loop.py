@@ -101,3 +101,34 @@ def test_the_sim_recipes_feeds_resume_to_the_uninterrupted_result(tmp_path, spec
     resumed = train(job("faulty", fail_at_step=5), Dist())
     assert resumed["resumes"] == 1 and resumed["step"] == reference["step"] == 6
     assert resumed["loss"] == pytest.approx(reference["loss"], abs=1e-4)
+
+
+def test_a_pruning_hook_stops_every_rank_at_the_step_it_says(tmp_path, make_job):
+    """The hook sees each validation row (rank 0); its True ends the run there, before train.steps."""
+    import dataclasses
+
+    seen = []
+
+    def hook(step, metrics):
+        seen.append((step, sorted(k for k in metrics if k.startswith("val/"))))
+        return step >= 3
+
+    job = dataclasses.replace(make_job(tmp_path), pruning=hook)  # eval_every=3, steps=6
+    result = train(job, Dist())
+    assert result["pruned_at_step"] == 3 and result["step"] == 3
+    assert [s for s, _ in seen] == [3] and "val/loss" in seen[0][1]
+    assert train(make_job(tmp_path / "plain"), Dist())["pruned_at_step"] is None
+
+
+def test_a_diverged_loss_stops_the_run(tmp_path, make_job, monkeypatch):
+    from acot.train import loop
+
+    real = loop.train_step
+
+    def diverging(state, micro, **kw):
+        out = real(state, micro, **kw)
+        return {**out, "loss": float("nan")} if state.step >= 2 else out
+
+    monkeypatch.setattr(loop, "train_step", diverging)
+    with pytest.raises(loop.NonFiniteLoss, match="loss nan at step 2"):
+        train(make_job(tmp_path), Dist())

@@ -5,65 +5,19 @@ results on the training run, and serving a registered policy."""
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
-import sys
 import time
-import urllib.request
 
 import pytest
 
 from acot.train.tracking import check_tracking_uri
 from pipelines.cli import main as acot
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def mlflow_server(tmp_path_factory):
-    base = tmp_path_factory.mktemp("mlflow")
-    port = _free_port()
-    cmd = [
-        sys.executable,
-        "-m",
-        "mlflow",
-        "server",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--workers",
-        "1",
-        "--backend-store-uri",
-        f"sqlite:///{base / 'mlflow.db'}",
-        "--artifacts-destination",
-        str(base / "art"),
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    uri = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 90
-    while True:
-        try:
-            urllib.request.urlopen(uri + "/health", timeout=2)
-            break
-        except OSError:
-            if time.time() > deadline or proc.poll() is not None:
-                proc.kill()
-                pytest.fail("mlflow server did not come up")
-            time.sleep(0.5)
-    yield uri
-    proc.terminate()
-    proc.wait(timeout=30)
+from tests.conftest import free_port
 
 
 def test_unreachable_server_fails_fast():
     start = time.time()
     with pytest.raises(ValueError, match="unreachable.*mlflow server"):
-        check_tracking_uri(f"http://127.0.0.1:{_free_port()}", timeout_s=2)
+        check_tracking_uri(f"http://127.0.0.1:{free_port()}", timeout_s=2)
     assert time.time() - start < 5
     with pytest.raises(ValueError, match="absolute"):
         check_tracking_uri("sqlite:///relative/mlflow.db")
