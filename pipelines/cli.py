@@ -22,6 +22,9 @@ for _key, _value in {
     "HF_HUB_OFFLINE": "1",
     "MUJOCO_GL": "egl",
     "PYOPENGL_PLATFORM": "egl",
+    # Under `uv run`, Ray would start every worker with the same `uv run` in the job's package directory,
+    # which builds a fresh (with --no-sync: empty) environment there; workers run the driver's interpreter
+    "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0",
 }.items():
     os.environ.setdefault(_key, _value)
 
@@ -60,6 +63,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "pipelines.sweep",
         "an Optuna study on Ray: trials train + evaluate, pruned from rank 0, resumable; MLflow, report",
     ),
+    "submit": ("pipelines.submit", "run an acot command on a Ray cluster as a Ray Job: `acot submit -- train ...`"),
+    "jobs": ("pipelines.jobs", "list, follow and stop the Ray Jobs of a cluster"),
 }
 
 CONFIG_DIR = Path(os.environ.get("ACOT_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))

@@ -20,6 +20,7 @@ Schedule = Literal["constant", "cosine"]
 TaskSampling = Literal["frames", "tasks"]
 Precision = Literal["auto", "float32", "bfloat16"]
 Parallel = Literal["ddp", "fsdp2"]
+Placement = Literal["pack", "spread", "strict_pack", "strict_spread"]
 
 
 def _positive(owner: str, **values: float) -> None:
@@ -198,6 +199,9 @@ class RayConfig:
     resources_per_worker: dict[str, float] | None = None  # overrides cpus_per_worker / GPU when given
     max_failures: int = 1  # worker-group restarts (each resumes from the latest checkpoint)
     parallel: Parallel = "ddp"  # ddp, or fsdp2 (fully_shard per block) for the full preset
+    # how the workers are placed on the cluster's nodes: pack (fill a node first), spread (one node each where
+    # possible), or their strict forms (fail rather than deviate)
+    placement: Placement = "pack"
     run_name: str | None = None  # Ray run name; None: the output directory's name
 
     def __post_init__(self):
@@ -209,6 +213,8 @@ class RayConfig:
             raise ValueError("ray.max_failures must be >= 0, or -1 for unlimited restarts")
         if self.parallel not in ("ddp", "fsdp2"):
             raise ValueError(f"ray.parallel={self.parallel!r}; use ddp or fsdp2")
+        if self.placement not in Placement.__args__:
+            raise ValueError(f"ray.placement={self.placement!r}; use {', '.join(Placement.__args__)}")
         _positive("ray", cpus_per_worker=self.cpus_per_worker)
 
 

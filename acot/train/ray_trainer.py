@@ -81,13 +81,44 @@ def quiet_ray_internals() -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
+def _probe() -> str:
+    import acot  # the worker runs our environment
+
+    return acot.__file__
+
+
+def check_workers_start(timeout_s: float | None = None) -> None:
+    """A Ray worker process must start and import acot within a bounded time. When it cannot (an environment
+    the workers lack: e.g. Ray's uv integration starting them in a fresh, empty venv), Ray retries starting it
+    without end and the training would wait forever; this turns that into an error with the fix."""
+    import ray
+
+    timeout_s = timeout_s or float(os.environ.get("ACOT_WORKER_START_TIMEOUT_S", 180))
+    ref = ray.remote(num_cpus=0, max_retries=0)(_probe).remote()
+    try:
+        ray.get(ref, timeout=timeout_s)
+    except ray.exceptions.GetTimeoutError:
+        ray.cancel(ref, force=True)
+        raise RuntimeError(
+            f"no Ray worker started within {timeout_s:.0f} s (ACOT_WORKER_START_TIMEOUT_S): the workers cannot "
+            "start the project's environment. Look for ModuleNotFoundError in the raylet log above; start acot "
+            "from its locked environment (.venv/bin/acot, or `uv run` without RAY_ENABLE_UV_RUN_RUNTIME_ENV=1), "
+            "and on a cluster make sure every node has the locked environment (infra/)"
+        ) from None
+
+
 def scaling_config(cfg: RayConfig):
     from ray.train import ScalingConfig
 
     resources = dict(cfg.resources_per_worker or {"CPU": cfg.cpus_per_worker})
     if cfg.use_gpu:
         resources.setdefault("GPU", 1)
-    return ScalingConfig(num_workers=cfg.num_workers, use_gpu=cfg.use_gpu, resources_per_worker=resources)
+    return ScalingConfig(
+        num_workers=cfg.num_workers,
+        use_gpu=cfg.use_gpu,
+        resources_per_worker=resources,
+        placement_strategy=cfg.placement.upper(),
+    )
 
 
 def run_ray_training(job: TrainJob, cfg: RayConfig) -> dict[str, Any]:
@@ -98,6 +129,12 @@ def run_ray_training(job: TrainJob, cfg: RayConfig) -> dict[str, Any]:
         )
     started = _init_ray(cfg)
     try:
+        from acot.cluster.storage import check_shared
+
+        check_workers_start()
+        nodes = check_shared(Path(job.run_dir).resolve())  # on a multi-node cluster: every node must see it
+        if nodes > 1:
+            log.info("run directory %s is visible on all %d nodes", job.run_dir, nodes)
         return _fit(job, cfg)
     finally:
         if started:

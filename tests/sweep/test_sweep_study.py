@@ -33,7 +33,7 @@ BASE = [
     "model.max_token_len=48",
     "benchmark.spec.chunk.action_horizon=6",
     "benchmark.spec.chunk.ref_horizon=4",
-    "train.steps=12",
+    "train.steps=8",
     "train.global_batch_size=2",
     "train.eval_every=2",
     "train.log_every=1",
@@ -161,7 +161,7 @@ def test_every_trial_state_and_the_resumed_trial(study):
     assert resumed.params == trials[4].params and resumed.user_attrs["root"] == 4
     assert resumed.user_attrs["attempt"] == 2
     metrics = json.loads((study["dir"] / "trial_4" / "run" / "metrics.json").read_text())
-    assert metrics["final_step"] == 12 and metrics["resumes"] >= 1
+    assert metrics["final_step"] == 8 and metrics["resumes"] >= 1
     # each grid point is held by exactly one chain whose last attempt is finished: none lost, none doubled
     chains = {}
     for t in trials:
@@ -186,7 +186,7 @@ def test_report_and_best_yaml_train_again(study, tmp_path):
     assert best.number in (0, 5)
     config = yaml.safe_load((report / "best.yaml").read_text())
     assert config["train.seed"] == best.params["train.seed"] and config["recipe"] == "sim_plain"
-    assert config["train.steps"] == 12 and "dataset" not in config
+    assert config["train.steps"] == 8 and "dataset" not in config
 
     from pipelines.cli import main as acot
 

@@ -13,24 +13,10 @@ from safetensors.torch import load_file, save_file
 from acot.data.stats import load_stats
 from pipelines.cli import compose, main
 from pipelines.common import dataset_spec, model_config
+from tests.conftest import TINY_TRAIN
 from tests.model.test_weights import lerobot_pi05_state
 
-# The tiny training dataset of conftest.py, described as plain overrides of the `sim` benchmark.
-DATA = [
-    "recipe=sim_plain",
-    "model=tiny",
-    "model.max_token_len=48",
-    "benchmark.spec.chunk.action_horizon=6",
-    "benchmark.spec.chunk.ref_horizon=4",
-    "train.steps=2",
-    "train.global_batch_size=2",
-    "train.eval_every=2",
-    "train.log_every=1",
-    "train.data.loader_workers=0",
-    "train.data.val_fraction=0.25",
-    "train.data.val_samples=2",
-    "ray.num_workers=1",
-]
+DATA = [*TINY_TRAIN, "train.steps=2"]
 FROZEN = ["model.freeze.llm=true", "model.freeze.embedder=true"]
 
 

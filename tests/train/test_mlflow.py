@@ -149,7 +149,7 @@ def test_acot_train_records_one_mlflow_run(mlflow_server, dataset, tmp_path, mon
     import pandas as pd
 
     assert acot(["runs", f"mlflow.tracking_uri={mlflow_server}", f"output={tmp_path / 'runs.csv'}"]) == 0
-    table = pd.read_csv(tmp_path / "runs.csv")
+    table = pd.read_csv(tmp_path / "runs.csv", dtype={"id": str})  # an id like 14757e63 is text
     assert len(table) == 1 and table["id"][0] == mlrun.info.run_id[:8]
     assert table["eval/sim/openloop/mse"][0] == pytest.approx(mse, abs=1e-4)
     assert acot(["runs", f"mlflow.tracking_uri={mlflow_server}", "filter=params.train.steps = '99'"]) == 0
