@@ -1,7 +1,8 @@
 """infra/: the files for clusters this machine cannot run (AWS, GCP, Kubernetes, SLURM, Docker), checked offline:
-the Ray launcher YAMLs by Ray's own config validation, the KubeRay manifests against the fields the ray.io/v1
-CRDs require (KubeRay 1.5: RayCluster spec.headGroupSpec.template, workerGroupSpecs[].groupName / template;
-RayJob spec.entrypoint or rayClusterSpec), the pod templates against what Kubernetes requires of a container,
+the Ray launcher YAMLs by Ray's own config validation; the KubeRay manifests for the fields KubeRay's ray.io/v1
+API documents as required (RayCluster spec.headGroupSpec with its template, workerGroupSpecs[].groupName and
+template; RayJob spec.entrypoint and rayClusterSpec; the CRDs themselves are not available offline here), the
+pod templates for what Kubernetes requires of a container,
 the sbatch script with `bash -n` and shellcheck, the Dockerfile and compose file for the pieces the rest of
 the project relies on."""
 

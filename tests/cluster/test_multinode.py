@@ -39,11 +39,11 @@ def two_nodes(tmp_path_factory):
     temp = Path("/tmp") / f"acot-2n-{os.getpid()}"
     port = free_port()
     address = f"127.0.0.1:{port}"
-    head = _start(["--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=1",
+    head = _start(["--head", f"--port={port}", f"--ray-client-server-port={free_port()}", "--node-ip-address=127.0.0.1", "--num-cpus=1",
                    "--include-dashboard=false", f"--temp-dir={temp}"], base / "head.log")  # fmt: skip
     procs = [head]
     try:
-        deadline = time.time() + 120
+        deadline = time.time() + 300  # a loaded machine starts raylets slowly
         while _alive_nodes(address) < 1:
             assert head.poll() is None and time.time() < deadline, (base / "head.log").read_text()[-2000:]
             time.sleep(2)
@@ -97,10 +97,10 @@ def test_a_training_survives_losing_a_node(data, tmp_path):  # noqa: F811
     port = free_port()
     address = f"127.0.0.1:{port}"
     node = ["--node-ip-address=127.0.0.1", "--num-cpus=1", f"--address={address}"]
-    procs = [_start(["--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=0",
+    procs = [_start(["--head", f"--port={port}", f"--ray-client-server-port={free_port()}", "--node-ip-address=127.0.0.1", "--num-cpus=0",
                      "--include-dashboard=false", f"--temp-dir={temp}"], tmp_path / "head.log")]  # fmt: skip
     try:
-        deadline = time.time() + 120
+        deadline = time.time() + 300  # a loaded machine starts raylets slowly
         while _alive_nodes(address) < 1:
             assert time.time() < deadline, (tmp_path / "head.log").read_text()[-2000:]
             time.sleep(2)

@@ -49,6 +49,7 @@ def head(tmp_path_factory):
     env = {**os.environ, "PATH": f"{VENV_BIN}:{os.environ['PATH']}", "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"}
     cmd = [
         str(VENV_BIN / "ray"), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
+        f"--ray-client-server-port={free_port()}",  # not the default 10001: another cluster here may hold it
         "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard}", "--include-dashboard=true",
         f"--temp-dir={temp}", "--disable-usage-stats",
     ]  # fmt: skip
@@ -127,14 +128,19 @@ def test_no_wait_then_status_logs_and_stop(head, data, tmp_path):
 
 
 @pytest.mark.slow  # ~1.5 min; the sweep itself is tested in CI by tests/sweep/test_sweep_study.py
-def test_submit_a_sweep(head, data, tmp_path):
+def test_submit_a_sweep(head, data, mlflow_server, tmp_path):
     sweeps = tmp_path / "sweeps"
     result = _acot("submit", "--address", head, "--", "sweep", "sweep=smoke", *TINY, *data,
-                   "train.optim.warmup_steps=0", f"sweep.dir={sweeps}",
-                   f"mlflow.tracking_uri=sqlite:///{tmp_path / 'm.db'}")  # fmt: skip
+                   "train.optim.warmup_steps=0", f"sweep.dir={sweeps}", f"mlflow.tracking_uri={mlflow_server}")  # fmt: skip
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     summary = (sweeps / "sim-smoke" / "report" / "summary.md").read_text()
     assert "1 complete, 1 pruned, 0 failed, 2 invalid" in summary, summary
+    import mlflow
+
+    mlflow.set_tracking_uri(mlflow_server)
+    runs = mlflow.search_runs(experiment_names=["acot/sim"], filter_string="tags.`optuna.study` = 'sim-smoke'")
+    (parent,) = runs[runs["tags.stage"] == "sweep"]["run_id"]
+    assert (runs["tags.mlflow.parentRunId"] == parent).sum() == 4  # one child per trial
 
 
 def test_checks_that_fail_before_any_upload(head, data, tmp_path):
@@ -148,6 +154,18 @@ def test_checks_that_fail_before_any_upload(head, data, tmp_path):
     missing = subprocess.run([sys.executable, "-m", "pipelines.cli", "submit", "--", "model-info"], cwd=ROOT,
                              env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert missing.returncode == 2 and "no cluster to submit to" in missing.stderr
+
+
+def test_cluster_profiles(tmp_path):
+    from types import SimpleNamespace
+
+    from pipelines.submit import _profile, connect
+
+    assert _profile(SimpleNamespace(profile="local"))["address"] == "http://127.0.0.1:8265"
+    with pytest.raises(ValueError, match="no cluster profile 'nope'.*profiles: local"):
+        _profile(SimpleNamespace(profile="nope"))
+    with pytest.raises(ValueError, match="needs the dashboard URL"):
+        connect(SimpleNamespace(address="127.0.0.1:6379", profile=None))
 
 
 def test_package_size_is_checked_before_upload(tmp_path):
