@@ -123,7 +123,7 @@ class Sweep:
                 "sweep on the cluster %s with a journal file (%s): safe only while every trial runs on this "
                 "host; give sweep.storage=postgresql://... for trials on other nodes",
                 address,
-                self.storage,
+                redact(self.storage),
             )
         with S.driver_lock(self.dir):
             self.study = S.load(self.sweep, self.name, self.storage)
@@ -138,7 +138,7 @@ class Sweep:
                 self.sweep.sampler,
                 n,
                 self.sweep.parallel,
-                self.storage,
+                redact(self.storage),
             )
             ray.init(address=address or "local", runtime_env=runtime_env(), include_dashboard=False)
             previous = signal.signal(signal.SIGTERM, _interrupt)  # a stopped job / scancel: as Ctrl-C
@@ -215,11 +215,12 @@ class Sweep:
         from acot.configs import to_dict
         from acot.sweep.tracking import study_run
 
+        storage = redact(self.storage)  # an RDB password never reaches MLflow
         settings = {
-            "sweep": {**to_dict(self.sweep), "storage": self.storage},
-            "overrides": " ".join(self.base),
+            "sweep": {**to_dict(self.sweep), "storage": storage},
+            "overrides": " ".join(redact(o) for o in self.base),
         }
-        tags = {**self.tags, "optuna.study": self.name, "optuna.storage": self.storage}
+        tags = {**self.tags, "optuna.study": self.name, "optuna.storage": storage}
         return study_run(self.uri, self.experiment, self.dir, self.name, settings, tags)
 
     def _report(self) -> dict[str, float]:
@@ -247,6 +248,13 @@ class Sweep:
                 out[key] = value
         out.update({k: decode(v) for k, v in trial.params.items()})
         return out
+
+
+def redact(text: str) -> str:
+    """An RDB URL's password never reaches a log or MLflow: postgresql://user:***@host/db."""
+    import re
+
+    return re.sub(r"(://[^:/@\s]+):[^@\s]+@", r"\1:***@", text)
 
 
 def _interrupt(signum, frame):

@@ -189,3 +189,12 @@ def test_acot_sweep_refuses_per_trial_keys_and_names_the_spaces(capsys):
     assert "pick a search space: sweep=<name>" in capsys.readouterr().err
     assert main(["sweep", "sweep=smoke", "output=/tmp/x"]) == 2
     assert "sets output= for every trial" in capsys.readouterr().err
+
+
+def test_rdb_passwords_never_reach_logs_or_mlflow():
+    from pipelines.sweep import redact
+
+    assert redact("postgresql://optuna:s3cr3t@db:5432/optuna") == "postgresql://optuna:***@db:5432/optuna"
+    assert redact("sweep.storage=postgresql://u:p@h/d") == "sweep.storage=postgresql://u:***@h/d"
+    assert redact("/abs/sweeps/s/study.journal") == "/abs/sweeps/s/study.journal"
+    assert redact("sqlite:////abs/optuna.db") == "sqlite:////abs/optuna.db"
