@@ -61,19 +61,16 @@ def submit(command: list[str], opts) -> int:
 
     name, overrides = command[0], command[1:]
     cfg = compose(overrides)  # the command's config errors surface here, before any upload
-    if name in TRACKED and not any(o.startswith("mlflow.tracking_uri=") for o in overrides):
+    if name in TRACKED:
         from acot.train.tracking import check_tracking_uri
         from pipelines.tracking import tracking_config
 
-        uri = tracking_config(cfg).tracking_uri
+        uri = tracking_config(cfg).tracking_uri  # the command line's mlflow.tracking_uri, else the default
         check_tracking_uri(uri)
-        if uri.startswith("sqlite:"):
-            log.warning("MLflow store %s is a file on this machine: the job sees it only on a shared path", uri)
-        overrides = [*overrides, f"mlflow.tracking_uri={uri}"]
-    elif name in TRACKED:
-        from acot.train.tracking import check_tracking_uri
-
-        check_tracking_uri(next(o for o in overrides if o.startswith("mlflow.tracking_uri=")).partition("=")[2])
+        if not any(o.startswith("mlflow.tracking_uri=") for o in overrides):
+            if uri.startswith("sqlite:"):
+                log.warning("MLflow store %s is a file on this machine: the job sees it only on a shared path", uri)
+            overrides = [*overrides, f"mlflow.tracking_uri={uri}"]
     project = CONFIG_DIR.parent
     spec = JobSpec(
         (name, *overrides),

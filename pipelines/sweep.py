@@ -21,6 +21,7 @@ from omegaconf import DictConfig
 
 from acot.configs import from_dict
 from acot.sweep.config import SweepConfig
+from pipelines.common import plain
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +44,7 @@ def run_overrides(overrides: list[str]) -> int:
 
         spaces = sorted(p.stem for p in (CONFIG_DIR / "sweep").glob("*.yaml"))
         raise ValueError(f"pick a search space: sweep=<name> (configs/sweep/: {', '.join(spaces)})")
-    sweep = from_dict(SweepConfig, _plain(cfg.sweep), "sweep")
+    sweep = from_dict(SweepConfig, plain(cfg.sweep), "sweep")
     base = [o for o in overrides if _key(o) != "sweep" and not _key(o).startswith("sweep.")]
     for o in base:
         if _key(o) in PER_TRIAL:
@@ -51,12 +52,6 @@ def run_overrides(overrides: list[str]) -> int:
                 f"acot sweep sets {_key(o)}= for every trial (sweeps/<study>/trial_<n>/); drop {o!r}"
             )
     return Sweep(cfg, sweep, base).run()
-
-
-def _plain(node) -> dict:
-    from pipelines.common import plain
-
-    return plain(node)
 
 
 class Sweep:
