@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from pipelines.submit import connect, exit_status, follow, parser
+from pipelines.submit import close_job_run, connect, exit_status, follow, parser
 
 RAW_ARGS = True  # argparse options, not Hydra overrides
 
@@ -29,6 +29,7 @@ def run_overrides(args: list[str]) -> int:
         raise ValueError(f"acot jobs {opts.action} needs a job id (acot jobs list shows them)")
     if opts.action == "status":
         info = client.get_job_info(opts.job_id)
+        close_job_run(info)  # a --no-wait job's MLflow run ends when someone sees the job end
         print(f"{opts.job_id} {info.status}" + (f": {info.message}" if info.message else ""))
         return 0
     if opts.action == "logs":

@@ -9,6 +9,11 @@ CPU (`--num-cpus` changes it), so it never holds a training slot. Its logs strea
 the job's (0 SUCCEEDED, 1 FAILED or STOPPED), so a DVC stage or a script can use it; Ctrl-C asks whether to
 stop the job or detach (without a terminal: stops it). `--no-wait` prints the job id and returns.
 
+A tracked command (train, rollout, openloop, sweep) gets a parent MLflow run for the job (stage=job, tagged
+with the submission id, the cluster and the command): the command's runs nest under it and its status follows
+the job's (FINISHED / FAILED / KILLED), set when `acot submit` or `acot jobs status|logs --follow|stop` sees the
+job end. A command line's own `mlflow.parent=` is kept instead.
+
 The cluster's address: `--address`, else RAY_ADDRESS, else `--profile <name>` (configs/cluster/<name>.yaml). With
 Ray token authentication (on by default in Ray 2.61) the token is read the way Ray reads it: RAY_AUTH_TOKEN,
 RAY_AUTH_TOKEN_PATH, ~/.ray/auth_token. `acot jobs` lists, tails and stops jobs.
@@ -61,6 +66,7 @@ def submit(command: list[str], opts) -> int:
 
     name, overrides = command[0], command[1:]
     cfg = compose(overrides)  # the command's config errors surface here, before any upload
+    job_id, parent, uri = submission_id(name), None, None
     if name in TRACKED:
         from acot.train.tracking import check_tracking_uri
         from pipelines.tracking import tracking_config
@@ -71,6 +77,10 @@ def submit(command: list[str], opts) -> int:
             if uri.startswith("sqlite:"):
                 log.warning("MLflow store %s is a file on this machine: the job sees it only on a shared path", uri)
             overrides = [*overrides, f"mlflow.tracking_uri={uri}"]
+    client = connect(opts)  # before the job's run is created: an unreachable cluster leaves nothing behind
+    if name in TRACKED and not any(o.lstrip("+").startswith("mlflow.parent=") for o in overrides):
+        parent = job_run(cfg, job_id, client.get_address(), command)
+        overrides = [*overrides, f"mlflow.parent={parent}"]
     project = CONFIG_DIR.parent
     spec = JobSpec(
         (name, *overrides),
@@ -79,25 +89,74 @@ def submit(command: list[str], opts) -> int:
         entrypoint_num_cpus=opts.num_cpus,
         entrypoint_num_gpus=opts.num_gpus,
     )
-    size = check_package_size(project)
-    client = connect(opts)
     commit, dirty = git_version()
+    meta = metadata(spec, commit, dirty)
+    if parent:
+        meta.update(mlflow_run_id=parent, mlflow_tracking_uri=uri)
     logging.getLogger("ray._private.runtime_env.packaging").setLevel(logging.WARNING)  # a line per .gitignore
-    job_id = _retry_while_starting(
-        lambda: client.submit_job(
-            entrypoint=spec.entrypoint,
-            submission_id=submission_id(name),
-            runtime_env=spec.runtime_env(),
-            metadata=metadata(spec, commit, dirty),
-            entrypoint_num_cpus=spec.entrypoint_num_cpus,
-            entrypoint_num_gpus=spec.entrypoint_num_gpus or None,
+    try:
+        size = check_package_size(project)
+        job_id = _retry_while_starting(
+            lambda: client.submit_job(
+                entrypoint=spec.entrypoint,
+                submission_id=job_id,
+                runtime_env=spec.runtime_env(),
+                metadata=meta,
+                entrypoint_num_cpus=spec.entrypoint_num_cpus,
+                entrypoint_num_gpus=spec.entrypoint_num_gpus or None,
+            )
         )
-    )
+    except BaseException as e:
+        if parent:  # never submitted: the job's run says so instead of staying RUNNING
+            _close_run(uri, parent, "FAILED", f"not submitted: {e}"[:500])
+        raise
     print(f"submitted {job_id} ({size / 2**20:.1f} MiB uploaded): {spec.entrypoint}", file=sys.stderr)
     if opts.no_wait:
         print(job_id)
         return 0
     return follow(client, job_id)
+
+
+def job_run(cfg, job_id: str, address: str, command: list[str]) -> str:
+    """The job's parent run in the command's experiment (RUNNING until the job ends) -> its id."""
+    from mlflow import MlflowClient
+
+    from acot.train.tracking import experiment_id
+    from pipelines.tracking import run_tags, tracking_config
+
+    tracking = tracking_config(cfg)
+    client = MlflowClient(tracking.tracking_uri)
+    tags = {
+        **run_tags(cfg, "job"),
+        "ray.submission_id": job_id,
+        "ray.address": address,
+        "acot_command": " ".join(command)[:5000],
+        "mlflow.note.content": f"Ray job {job_id} on {address}: acot {' '.join(command)}"[:5000],
+    }
+    run = client.create_run(experiment_id(client, tracking.experiment), run_name=f"job {job_id}", tags=tags)
+    return run.info.run_id
+
+
+JOB_RUN_STATUS = {"SUCCEEDED": "FINISHED", "FAILED": "FAILED", "STOPPED": "KILLED"}
+
+
+def close_job_run(info) -> None:
+    """The job's parent run (from its metadata) ended as the job did; a no-op for jobs without one."""
+    meta = info.metadata or {}
+    status = str(info.status)
+    if meta.get("mlflow_run_id") and status in JOB_RUN_STATUS:
+        try:
+            _close_run(meta["mlflow_tracking_uri"], meta["mlflow_run_id"], JOB_RUN_STATUS[status], status)
+        except Exception as e:  # the job's outcome stands; an unreachable tracking server only loses the tag
+            log.warning("could not close the job's MLflow run %s: %s", meta["mlflow_run_id"], e)
+
+
+def _close_run(uri: str, run_id: str, status: str, job_status: str) -> None:
+    from mlflow import MlflowClient
+
+    client = MlflowClient(uri)
+    client.set_tag(run_id, "ray.job_status", job_status)
+    client.set_terminated(run_id, status=status)
 
 
 def _retry_while_starting(call, timeout_s: float = 90.0):
@@ -138,6 +197,7 @@ def exit_status(client, job_id: str, timeout_s: float = 60.0) -> int:
         time.sleep(1)
         info = client.get_job_info(job_id)
     status = str(info.status)
+    close_job_run(info)
     print(f"job {job_id} {status}" + (f": {info.message}" if status != "SUCCEEDED" and info.message else ""), file=sys.stderr)
     return 0 if status == "SUCCEEDED" else 1
 

@@ -25,8 +25,9 @@ from pipelines.common import plain
 
 log = logging.getLogger(__name__)
 
-# Set by the sweep for each trial; the command line must leave them to it.
-PER_TRIAL = ("output", "policy", "report", "rollout.dir", "mlflow.parent")
+# Set by the sweep for each trial; the command line must leave them to it (`mlflow.parent=` on the command
+# line nests the study's run, e.g. under a submitted job's, and each trial's runs under the trial's).
+PER_TRIAL = ("output", "policy", "report", "rollout.dir")
 # Overrides that do not change what a trial learns or scores (resources, tracking): free to differ on a rerun.
 NOT_EXPERIMENT = ("ray.", "mlflow.", "sweep.", "sweep=", "rollout.workers")
 
@@ -45,7 +46,7 @@ def run_overrides(overrides: list[str]) -> int:
         spaces = sorted(p.stem for p in (CONFIG_DIR / "sweep").glob("*.yaml"))
         raise ValueError(f"pick a search space: sweep=<name> (configs/sweep/: {', '.join(spaces)})")
     sweep = from_dict(SweepConfig, plain(cfg.sweep), "sweep")
-    base = [o for o in overrides if _key(o) != "sweep" and not _key(o).startswith("sweep.")]
+    base = [o for o in overrides if _key(o) not in ("sweep", "mlflow.parent") and not _key(o).startswith("sweep.")]
     for o in base:
         if _key(o) in PER_TRIAL:
             raise ValueError(
@@ -216,7 +217,10 @@ class Sweep:
             "overrides": " ".join(redact(o) for o in self.base),
         }
         tags = {**self.tags, "optuna.study": self.name, "optuna.storage": storage}
-        return study_run(self.uri, self.experiment, self.dir, self.name, settings, tags)
+        from pipelines.tracking import parent_run, tracking_config
+
+        parent = parent_run(self.cfg, tracking_config(self.cfg), self.tags)  # the command line's mlflow.parent
+        return study_run(self.uri, self.experiment, self.dir, self.name, settings, tags, parent)
 
     def _report(self) -> dict[str, float]:
         from acot.sweep.report import write_report

@@ -27,9 +27,11 @@ def study_run(
     name: str,
     settings: Mapping[str, Any],
     tags: Mapping[str, str],
+    parent: str | None = None,
 ) -> str:
-    """The study's parent run (created once, recorded in ``<study>/mlflow_run.json``; a rerun continues it)."""
-    return T.start_run(uri, experiment, study_dir, f"sweep {name}", settings, {**tags, "stage": "sweep"})
+    """The study's parent run (created once, recorded in ``<study>/mlflow_run.json``; a rerun continues it),
+    nested under ``parent`` where given (a submitted job's run; a rerun under another job moves it there)."""
+    return T.start_run(uri, experiment, study_dir, f"sweep {name}", settings, {**tags, "stage": "sweep"}, parent)
 
 
 def trial_run(

@@ -99,6 +99,11 @@ def test_submit_a_training_and_find_its_outputs_and_mlflow_run(head, data, mlflo
     (job,) = [j for j in JobSubmissionClient(head).list_jobs() if (j.metadata or {}).get("acot_command", "").startswith("train ") and f"output={out} " in j.metadata["acot_command"]]  # fmt: skip
     assert job.metadata["git_commit"] and job.metadata["user"] and str(job.status) == "SUCCEEDED"
     assert job.entrypoint.startswith("python -m pipelines.cli train ") and job.entrypoint.endswith("ray.address=auto")
+    # the job is a parent run: the training run nests under it, and it ended as the job did
+    parent = client.get_run(run.data.tags["mlflow.parentRunId"])
+    assert parent.info.run_id == job.metadata["mlflow_run_id"] and parent.info.status == "FINISHED"
+    assert parent.data.tags["stage"] == "job" and parent.data.tags["ray.submission_id"] == job.submission_id
+    assert parent.data.tags["ray.job_status"] == "SUCCEEDED" and parent.info.run_name == f"job {job.submission_id}"
 
 
 def test_a_failing_job_exits_non_zero_with_its_failure(head, data, tmp_path):
@@ -108,6 +113,11 @@ def test_a_failing_job_exits_non_zero_with_its_failure(head, data, tmp_path):
                    f"output={tmp_path / 'run'}", f"mlflow.tracking_uri=sqlite:///{tmp_path / 'm.db'}")  # fmt: skip
     assert result.returncode == 1
     assert "dataset=/nonexistent/lerobot does not exist" in result.stdout and "FAILED" in result.stderr
+    import mlflow
+
+    store = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'm.db'}")
+    (job,) = store.search_runs([store.get_experiment_by_name("acot/sim").experiment_id], "tags.stage = 'job'")
+    assert job.info.status == "FAILED" and job.data.tags["ray.job_status"] == "FAILED"
 
 
 def test_no_wait_then_status_logs_and_stop(head, data, tmp_path):
@@ -121,8 +131,14 @@ def test_no_wait_then_status_logs_and_stop(head, data, tmp_path):
     assert job_id in listed.stdout
     status = _acot("jobs", "--address", head, "status", job_id)
     assert status.returncode == 0 and any(s in status.stdout for s in ("PENDING", "RUNNING"))
+    import mlflow
+
+    store = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'm.db'}")
+    (job,) = store.search_runs([store.get_experiment_by_name("acot/sim").experiment_id], "tags.stage = 'job'")
+    assert job.info.status == "RUNNING" and job.data.tags["ray.submission_id"] == job_id
     stopped = _acot("jobs", "--address", head, "stop", job_id, timeout=120)
     assert stopped.returncode == 1 and "STOPPED" in stopped.stderr
+    assert store.get_run(job.info.run_id).info.status == "KILLED"  # `acot jobs stop` saw it end
     logs = _acot("jobs", "--address", head, "logs", job_id)
     assert logs.returncode == 0
 
@@ -141,6 +157,8 @@ def test_submit_a_sweep(head, data, mlflow_server, tmp_path):
     runs = mlflow.search_runs(experiment_names=["acot/sim"], filter_string="tags.`optuna.study` = 'sim-smoke'")
     (parent,) = runs[runs["tags.stage"] == "sweep"]["run_id"]
     assert (runs["tags.mlflow.parentRunId"] == parent).sum() == 4  # one child per trial
+    (study,) = runs[runs["tags.stage"] == "sweep"]["tags.mlflow.parentRunId"]  # the study under the job's run
+    assert mlflow.get_run(study).data.tags["stage"] == "job"
 
 
 def test_checks_that_fail_before_any_upload(head, data, tmp_path):
