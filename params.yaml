@@ -6,6 +6,23 @@
 benchmarks:
   sim:
     recipe: sim
+# external: benchmarks whose data (a LeRobot dataset at `dataset`) and, for closed loop, simulator venv come
+# from outside (ext_check@<b> ... ext_report@<b>). Stages of an entry this machine cannot run are skipped
+# with what is missing (metrics/<b>/check.json, reports/<b>/report.md). Every entry names all four keys;
+# `overrides` (Hydra overrides, "" for none) go to every stage of it. A machine without an entry's data
+# replaces its results in the workspace with placeholders: commit dvc.lock from the machine that ran it.
+# LIBERO needs its venv: ACOT_LIBERO_PYTHON=<venv>/bin/python (acot/eval/envs/libero.py says how).
+external:
+  libero:
+    recipe: libero
+    dataset: data/lerobot/libero       # e.g. the LeRobot-format LIBERO demos (docs/data.md)
+    eval: rollout
+    overrides: model.init=checkpoints/pi05_base   # the official recipe fine-tunes pi0.5 (docs/configuration.md)
+  agibot_g1:
+    recipe: agibot_g1
+    dataset: data/lerobot/agibot_g1    # your robot's demonstrations, LeRobot format
+    eval: openloop
+    overrides: model.init=checkpoints/pi05_base
 collect:
   episodes_per_task: 50
   seed: 0

@@ -62,10 +62,21 @@ reporting:
   train_metrics: metrics/${benchmark.name}/train.json
   run: runs/${benchmark.name}     # history.jsonl and loss_curves.png of the training run
   rollout: metrics/${benchmark.name}/rollout.json
+  openloop: metrics/${benchmark.name}/openloop.json   # real-robot benchmarks: scored open loop
   references:
     expert: metrics/${benchmark.name}/rollout_expert.json
     random: metrics/${benchmark.name}/rollout_random.json
   videos: reports/rollout/${benchmark.name}/policy/videos
+  check: null             # external benchmarks: `acot check`'s verdict; a skipped benchmark's report says why
+  # what `dvc plots show` draws (top-level plots of dvc.yaml: one chart per benchmark file in each directory)
+  train_curve: metrics/plots/train_curve/${benchmark.name}.csv
+  success: metrics/plots/success/${benchmark.name}.csv
+
+# `acot check`: can this machine run an external benchmark's stages (dvc.yaml `external`): its dataset is a
+# LeRobot dataset at `dataset=`, and a closed-loop evaluation needs its simulator (rollout.env.python)
+check:
+  eval: rollout           # rollout (needs the simulator) | openloop (real-robot data, held-out episodes)
+  import_timeout_s: 120   # for importing the simulator in its venv
 
 runs:                   # `acot runs`: which runs of the benchmark's experiment are compared
   stage: train          # train | rollout | openloop | pipeline | sweep | trial (a sweep's trials)

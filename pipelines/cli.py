@@ -63,6 +63,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "pipelines.sweep",
         "an Optuna study on Ray: trials train + evaluate, pruned from rank 0, resumable; MLflow, report",
     ),
+    "check": ("pipelines.check", "can this machine run an external benchmark's stages (its data, its simulator)"),
+    "gate": ("pipelines.gate", "run a DVC stage of an external benchmark, or write its placeholders when skipped"),
     "submit": ("pipelines.submit", "run an acot command on a Ray cluster as a Ray Job: `acot submit -- train ...`"),
     "jobs": ("pipelines.jobs", "list, follow and stop the Ray Jobs of a cluster"),
 }

@@ -10,6 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from acot.configs import from_dict
 from acot.data.spec import DatasetSpec
+from pipelines.gate import placeholder_reason
 from pipelines.schema import strip_unset
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +40,10 @@ def required_path(cfg: DictConfig, key: str, *, exists: bool = False, example: s
     path = Path(str(value)).expanduser()
     if exists and not path.exists():
         raise ValueError(f"{key}={path} does not exist")
+    if exists:
+        reason = placeholder_reason(path)  # a skipped DVC stage's output (pipelines/gate.py)
+        if reason:
+            raise ValueError(f"{key}={path} is the placeholder of a skipped DVC stage, not a result: {reason}")
     return path
 
 

@@ -7,13 +7,15 @@ pipeline's layout) and writes
                                   samples/s, final losses, curves), evaluation (success per task with Wilson
                                   intervals, the expert / random reference rows, episode lengths, latency, the
                                   episode videos) and the exact config and code version (git commit, dvc.lock)
-    <output>/loss_curves.png      copied from the run, so the report directory stands alone
+    <output>/report.html          the same page as HTML (images and links relative, so the directory stands alone)
+    <output>/loss_curves.png      copied from the run
     metrics/<b>/summary.json      the same numbers as JSON (`dvc metrics show` / `diff`, `dvc exp show`)
-    metrics/<b>/train_curve.csv   step, losses, validation: `dvc plots show` draws it
-    metrics/<b>/success.csv       task, success rate: `dvc plots show` draws it
+    metrics/plots/train_curve/<b>.csv   step, losses, validation   } `dvc plots show`: dvc.yaml's top-level
+    metrics/plots/success/<b>.csv       task, success rate         } plots, one chart per benchmark
 
-A missing evaluation (a real-robot benchmark scored open loop, or a stage not run) is reported as missing,
-not guessed.
+A real-robot benchmark's evaluation is its open-loop scores; a missing evaluation (a stage not run) is reported
+as missing, not guessed; an external benchmark that `acot check` found unrunnable gets a report saying what is
+missing (and empty plots), and its placeholders are not read as results.
 """
 
 from __future__ import annotations
@@ -39,7 +41,10 @@ CURVE_KEYS = ("loss", "action_flow", "ear_flow", "aux", "val/loss", "val/action_
 
 
 def _load(path: str | None) -> dict[str, Any] | None:
-    if not path or not Path(path).is_file():
+    """A stage's JSON, or None where the stage did not run or was skipped (a gate placeholder)."""
+    from pipelines.gate import placeholder_reason
+
+    if not path or not Path(path).is_file() or placeholder_reason(Path(path)):
         return None
     return json.loads(Path(path).read_text())
 
@@ -56,6 +61,7 @@ def summarize(benchmark: str, recipe: str, inputs: dict[str, Any]) -> dict[str, 
     """The report's numbers, taken from the stages' own files (nothing recomputed but sums and ratios)."""
     collect, convert, qa = (_load(inputs.get(k)) for k in ("collect", "convert", "qa"))
     train, rollout = _load(inputs.get("train_metrics")), _load(inputs.get("rollout"))
+    openloop, check = _load(inputs.get("openloop")), _load(inputs.get("check"))
     commit, dirty = git_version()
     lock = Path("dvc.lock")  # DVC runs the stage in the project root
     summary: dict[str, Any] = {
@@ -67,7 +73,9 @@ def summarize(benchmark: str, recipe: str, inputs: dict[str, Any]) -> dict[str, 
         "dataset": None,
         "training": None,
         "evaluation": None,
+        "openloop": None,
         "references": {},
+        "skipped": None if check is None or check["available"] else check["missing"],
     }
     if convert or qa:
         summary["dataset"] = {
@@ -93,6 +101,9 @@ def summarize(benchmark: str, recipe: str, inputs: dict[str, Any]) -> dict[str, 
         summary["training"] = {k: train.get(k) for k in keys}
     if rollout:
         summary["evaluation"] = _evaluation(rollout)
+    if openloop:
+        keys = ("mse", "chunk_start_l2", "gripper_accuracy", "mse_per_dim", "frames")
+        summary["openloop"] = {k: openloop.get(k) for k in keys} | {"episodes": len(openloop["episodes"])}
     for name, path in (inputs.get("references") or {}).items():
         reference = _load(path)
         if reference:
@@ -128,6 +139,9 @@ def markdown(summary: dict[str, Any], videos: list[Path], out_dir: Path, curves:
         + f", dvc.lock sha256 `{(summary['dvc_lock_sha256'] or 'n/a')[:12]}`.",
         "",
     ]
+    if summary["skipped"]:
+        lines += ["**Skipped**: this machine cannot run the benchmark's stages yet (`acot check`):", ""]
+        lines += [f"- {m}" for m in summary["skipped"]] + [""]
     d = summary["dataset"]
     lines += ["## Dataset", ""]
     if d is None:
@@ -159,16 +173,22 @@ def markdown(summary: dict[str, Any], videos: list[Path], out_dir: Path, curves:
         lines += [""]
     lines += ["## Evaluation", ""]
     rows = [("policy", summary["evaluation"])] + list(summary["references"].items())
-    if summary["evaluation"] is None:
+    o = summary["openloop"]
+    if o is not None:
+        grip = "n/a" if o["gripper_accuracy"] is None else _pct(o["gripper_accuracy"])
         lines += [
-            "No closed-loop evaluation (real-robot benchmarks are scored open loop: `acot openloop`).",
+            f"Open loop on {o['episodes']} held-out episodes ({o['frames']} frames): chunk MSE {o['mse']:.4g}, "
+            f"first-action L2 {o['chunk_start_l2']:.4g}, gripper accuracy {grip}.",
             "",
         ]
+    elif summary["evaluation"] is None:
+        lines += ["No evaluation ran (a real-robot benchmark is scored open loop: `acot openloop`).", ""]
     tasks = sorted({task for _, e in rows if e for task in e["per_task"]})
-    lines += [
-        "| | " + " | ".join(tasks) + " | suite (Wilson 95%) | mean length |",
-        "|---" * (len(tasks) + 3) + "|",
-    ]
+    if any(e for _, e in rows):
+        lines += [
+            "| | " + " | ".join(tasks) + " | suite (Wilson 95%) | mean length |",
+            "|---" * (len(tasks) + 3) + "|",
+        ]
     for name, e in rows:
         if e is None:
             continue
@@ -196,40 +216,63 @@ def markdown(summary: dict[str, Any], videos: list[Path], out_dir: Path, curves:
     return "\n".join(lines)
 
 
-def write_csvs(summary: dict[str, Any], run_dir: Path | None, metrics_dir: Path) -> None:
-    metrics_dir.mkdir(parents=True, exist_ok=True)
-    history = read_history(run_dir) if run_dir is not None else {}
+def write_csvs(summary: dict[str, Any], run_dir: Path | None, curve_csv: Path, success_csv: Path) -> None:
+    """The plot data (empty tables where nothing ran: DVC draws an empty chart, not an error)."""
+    history = read_history(run_dir) if run_dir is not None and summary["training"] else {}
     steps = sorted({s for k in CURVE_KEYS for s, _ in history.get(k, [])})
-    with (metrics_dir / "train_curve.csv").open("w", newline="") as f:
+    curve_csv.parent.mkdir(parents=True, exist_ok=True)
+    success_csv.parent.mkdir(parents=True, exist_ok=True)
+    with curve_csv.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["step", *CURVE_KEYS])
         values = {k: dict(history.get(k, [])) for k in CURVE_KEYS}
         for step in steps:
             writer.writerow([step, *(values[k].get(step, "") for k in CURVE_KEYS)])
-    with (metrics_dir / "success.csv").open("w", newline="") as f:
+    with success_csv.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["task", "success_rate"])
         for task, m in ((summary["evaluation"] or {}).get("per_task") or {}).items():
             writer.writerow([task, m["success_rate"]])
 
 
+def html(page: str, title: str) -> str:
+    """The Markdown report as a standalone HTML page (tables on: the results are tables)."""
+    from html import escape
+
+    from markdown_it import MarkdownIt
+
+    body = MarkdownIt("commonmark", {"html": False}).enable("table").render(page)  # findings may hold "<...>"
+    style = (
+        "body{font-family:system-ui,sans-serif;max-width:60rem;margin:2rem auto;padding:0 1rem}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.25rem .5rem;text-align:right}"
+        "td:first-child,th:first-child{text-align:left}img{max-width:100%}"
+    )
+    return (
+        f'<!doctype html>\n<html><head><meta charset="utf-8"><title>{escape(title)}</title>'
+        f"<style>{style}</style></head>\n<body>\n{body}</body></html>\n"
+    )
+
+
 def main(cfg: DictConfig) -> int:
     out_dir = required_path(cfg, "output", example=f"reports/{cfg.benchmark.name}")
     inputs = plain(cfg.reporting)
     metrics_dir = Path(inputs.pop("metrics_dir"))
+    curve_csv, success_csv = Path(inputs.pop("train_curve")), Path(inputs.pop("success"))
     run_dir = Path(inputs["run"]) if inputs.get("run") else None
     # (the stage's tracked copy of <run>/metrics.json: a DVC checkout restores it with the policy)
     summary = summarize(str(cfg.benchmark.name), str(cfg.get("recipe")), inputs)
     out_dir.mkdir(parents=True, exist_ok=True)
     curves = None
-    if run_dir is not None and (run_dir / "loss_curves.png").is_file():
+    if run_dir is not None and summary["training"] and (run_dir / "loss_curves.png").is_file():
         curves = out_dir / "loss_curves.png"
         shutil.copyfile(run_dir / "loss_curves.png", curves)
     video_root = Path(inputs["videos"]) if inputs.get("videos") else None
     videos = sorted(video_root.rglob("*.mp4")) if video_root and video_root.is_dir() else []
     links = [Path(os.path.relpath(v, out_dir)) for v in videos]
-    (out_dir / "report.md").write_text(markdown(summary, links, out_dir, curves))
+    page = markdown(summary, links, out_dir, curves)
+    (out_dir / "report.md").write_text(page)
+    (out_dir / "report.html").write_text(html(page, f"{cfg.benchmark.name}: report"))
     write_json(metrics_dir / "summary.json", summary)
-    write_csvs(summary, run_dir, metrics_dir)
+    write_csvs(summary, run_dir, curve_csv, success_csv)
     log.info("report: %s, %s", out_dir / "report.md", metrics_dir / "summary.json")
     return 0

@@ -84,6 +84,7 @@ class RootSchema:
     collect: Any = _leaf()
     convert: Any = _leaf()
     validate: Any = _leaf()
+    check: Any = _leaf()
     stats: Any = _leaf()
     openloop: Any = _leaf()
     rollout: Any = _leaf()

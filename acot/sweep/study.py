@@ -166,9 +166,13 @@ def recover(study: optuna.Study, cfg: SweepConfig) -> list[FrozenTrial]:
     for trial in stale:
         fail_trial(study, trial._trial_id, f"{INTERRUPTED}: the sweep driving it stopped")
     queued = sum(queue_next_attempt(study, chain, cfg) for chain in chains(study).values())
-    if cfg.sampler == "grid":
+    if cfg.sampler == "grid":  # the points in order, up to sweep.n_trials (a later, larger budget adds more)
+        points = grid_points(cfg)
+        limit = len(points) if cfg.n_trials is None else min(len(points), cfg.n_trials)
         held = [trial_params(t) for t in study.get_trials(deepcopy=False)]
-        for point in grid_points(cfg):
+        for point in points:
+            if budget_used(study) >= limit:
+                break
             if storable_params(point) not in held:
                 study.enqueue_trial(storable_params(point))
     if stale or queued:

@@ -17,5 +17,5 @@ env:
                          # rendered stock); {reflections: false, multisamples: 0} is much faster
                          # (docs/performance.md)
   settle_steps: 10
-  python: null             # e.g. /opt/libero/bin/python
+  python: ${oc.env:ACOT_LIBERO_PYTHON,null}   # the venv's interpreter, e.g. ~/.cache/acot/libero-venv/bin/python
   config_path: null        # LIBERO_CONFIG_PATH for the env process

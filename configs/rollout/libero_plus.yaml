@@ -17,5 +17,5 @@ env:
                          # rendered stock); {reflections: false, multisamples: 0} is much faster
                          # (docs/performance.md)
   settle_steps: 10
-  python: null
+  python: ${oc.env:ACOT_LIBERO_PYTHON,null}   # the LIBERO venv's interpreter (LIBERO-Plus runs in it)
   config_path: null

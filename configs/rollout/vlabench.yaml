@@ -16,4 +16,4 @@ env:
   max_substeps: 1          # env steps per action while the arm converges to the IK target
   tolerance: 0.01
   intention_threshold: 0.1
-  python: null             # e.g. ~/.cache/acot/vlabench-venv/bin/python
+  python: ${oc.env:ACOT_VLABENCH_PYTHON,null}   # the venv's interpreter, e.g. ~/.cache/acot/vlabench-venv/bin/python

@@ -58,6 +58,7 @@ def two_nodes(tmp_path_factory):
             stop_ray_node(proc)
 
 
+@pytest.mark.slow  # a second Ray node and a training across both (~2 min)
 def test_training_spread_over_two_nodes(two_nodes, data, tmp_path):  # noqa: F811
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "pipelines.cli", "train", *TINY, *data, "ray.num_workers=2",

@@ -1,5 +1,6 @@
 """The sweep's parts without Ray: its typed config and the shipped spaces, grid points, the study's resume
-bookkeeping (interrupted and failed chains), pruners and the rank-0 pruning hook on a real journal."""
+bookkeeping (interrupted and failed chains), pruners and the rank-0 pruning hook, each on a real journal file
+and on a real PostgreSQL server (the storage of a sweep whose trials run on several machines)."""
 
 from __future__ import annotations
 
@@ -85,12 +86,18 @@ def test_grid_points_product_and_listed_order():
     assert [p["model.iar.kv_downsample_ratio"] for p in grid_points(ranged)] == [1, 4, 7]
 
 
+@pytest.fixture(params=["journal", "postgresql"])
+def storage(request):
+    """None (the study's journal file) or the URL of a fresh PostgreSQL database."""
+    return None if request.param == "journal" else request.getfixturevalue("postgres")("optuna")
+
+
 def _study(tmp_path, cfg):
     return S.load(cfg, "s", S.storage_url(cfg, tmp_path))
 
 
-def test_recover_fails_stale_trials_and_queues_their_next_attempt(tmp_path):
-    cfg = sweep()
+def test_recover_fails_stale_trials_and_queues_their_next_attempt(tmp_path, storage):
+    cfg = sweep(storage=storage)
     study = _study(tmp_path, cfg)
     S.recover(study, cfg)  # a fresh grid study: every point queued, in order
     assert len(study.get_trials(states=(TrialState.WAITING,))) == 6
@@ -112,8 +119,17 @@ def test_recover_fails_stale_trials_and_queues_their_next_attempt(tmp_path):
     assert len(again.trials) == 7
 
 
-def test_failed_chains_get_sweep_retries_more_attempts(tmp_path):
-    cfg = sweep(sampler="random", n_trials=2, retries=1)
+def test_a_grid_runs_only_its_budget_and_a_larger_one_adds_the_next_points(tmp_path, storage):
+    study = _study(tmp_path, sweep(storage=storage, n_trials=2))
+    S.recover(study, sweep(storage=storage, n_trials=2))
+    waiting = study.get_trials(states=(TrialState.WAITING,))
+    assert [S.trial_params(t) for t in waiting] == [{"model.variant": "baseline", "train.seed": s} for s in (0, 1)]
+    S.recover(study, sweep(storage=storage, n_trials=4))  # the same command with a larger budget
+    assert S.budget_used(study) == 4 and len(study.trials) == 4
+
+
+def test_failed_chains_get_sweep_retries_more_attempts(tmp_path, storage):
+    cfg = sweep(sampler="random", n_trials=2, retries=1, storage=storage)
     study = _study(tmp_path, cfg)
     failed = study.ask({"model.variant": optuna.distributions.CategoricalDistribution(["baseline", "ear"])})
     failed.set_user_attr("fail_reason", "RuntimeError: boom")
@@ -130,8 +146,8 @@ def test_failed_chains_get_sweep_retries_more_attempts(tmp_path):
     assert not S.queue_next_attempt(study, S.chains(study)[invalid.number], cfg)  # never retried
 
 
-def test_a_rerun_with_other_experiment_settings_is_refused(tmp_path):
-    study = _study(tmp_path, sweep())
+def test_a_rerun_with_other_experiment_settings_is_refused(tmp_path, storage):
+    study = _study(tmp_path, sweep(storage=storage))
     S.check_same_experiment(study, {"overrides": ["train.steps=10"]})
     S.check_same_experiment(study, {"overrides": ["train.steps=10"]})
     with pytest.raises(ValueError, match="different overrides.*sweep.study=<name>"):
@@ -152,9 +168,10 @@ def test_every_pruner_kind_builds(kind):
     assert isinstance(S.build_pruner(sweep(pruner={"kind": kind}).pruner), optuna.pruners.BasePruner)
 
 
-def test_the_pruning_hook_reports_to_the_study_in_its_direction(tmp_path):
+def test_the_pruning_hook_reports_to_the_study_in_its_direction(tmp_path, storage):
     """A loss under a success objective is reported negated; the threshold is given in the loss's own sign."""
-    cfg = sweep(pruner={"kind": "threshold", "metric": "val/loss", "direction": "minimize", "upper": 2.0})
+    cfg = sweep(pruner={"kind": "threshold", "metric": "val/loss", "direction": "minimize", "upper": 2.0},
+                storage=storage)  # fmt: skip
     study = _study(tmp_path, cfg)
     trial = study.ask()
     hook = OptunaPruning(S.storage_url(cfg, tmp_path), "s", trial._trial_id, cfg.pruner, cfg.prune_sign)

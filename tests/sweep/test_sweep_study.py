@@ -20,6 +20,7 @@ from pathlib import Path
 import optuna
 import pytest
 import yaml
+from optuna.trial import TrialState
 
 from tests.conftest import free_port, wait_http
 
@@ -76,8 +77,8 @@ SPACE = {
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory, mlflow_server):
-    """Run the sweep, kill it during the last trial, run it again. -> what the tests inspect."""
+def project(tmp_path_factory, mlflow_server):
+    """The generated dataset, its statistics and a config tree with the test space -> base, env, inputs."""
     from acot.configs import from_dict
     from acot.data.spec import DatasetSpec
     from acot.data.stats import compute_stats, lerobot_episode_source, save_stats
@@ -98,6 +99,13 @@ def study(tmp_path_factory, mlflow_server):
     shutil.copytree(ROOT / "configs", base / "configs")
     (base / "configs" / "sweep" / "states.yaml").write_text(yaml.safe_dump(SPACE, sort_keys=False))
     inputs = [f"dataset={data}", f"stats={base / 'stats.json'}", f"mlflow.tracking_uri={mlflow_server}"]
+    return base, env, inputs
+
+
+@pytest.fixture(scope="module")
+def study(project, mlflow_server):
+    """Run the sweep, kill it during the last trial, run it again. -> what the tests inspect."""
+    base, env, inputs = project
     command = [
         sys.executable, "-m", "pipelines.cli", "sweep", "sweep=states", *BASE, *inputs,
         f"sweep.dir={base / 'sweeps'}",
@@ -259,3 +267,23 @@ def test_a_second_driver_of_the_same_study_is_refused(study):
     refused = pytest.raises(ValueError, match="another acot sweep drives this study")
     with driver_lock(study["dir"]), refused, driver_lock(study["dir"]):
         pass
+
+
+@pytest.mark.slow  # a second study (~1.5 min); the RDB bookkeeping itself runs in CI (tests/sweep/test_config.py)
+def test_a_study_on_postgresql(project, postgres):
+    """The cluster setup: the study in PostgreSQL, trials' intermediate values written by their training's rank 0
+    from Ray workers; the first three points end COMPLETE, FAIL (invalid) and PRUNED as on the journal."""
+    base, env, inputs = project
+    url = postgres("sweep")
+    command = [
+        sys.executable, "-m", "pipelines.cli", "sweep", "sweep=states", *BASE, *inputs,
+        f"sweep.dir={base / 'sweeps_pg'}", "sweep.n_trials=3", f"sweep.storage='{url}'",  # quoted: it has ?host=
+    ]  # fmt: skip
+    done = subprocess.run(command, cwd=base, env=env, capture_output=True, text=True, timeout=480)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    trials = optuna.load_study(study_name="sim-states", storage=url).trials
+    seen = [(t.number, t.state.name, t.user_attrs.get("fail_reason")) for t in trials]
+    assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.PRUNED], seen
+    assert trials[1].user_attrs["fail_reason"].startswith("invalid:")
+    assert trials[2].intermediate_values  # reported by the trial's training, in another process
+    assert not (base / "sweeps_pg" / "sim-states" / "study.journal").exists()

@@ -175,3 +175,30 @@ def test_acot_train_reports_user_errors_before_starting_ray(dataset, tmp_path, c
     # sim trains with model.conditioning; this dataset has no environment state
     assert acot(["train", *common[:-1]]) == 2
     assert "lacks: re-collect/convert" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a server of its own and its schema migrations on PostgreSQL (~1 min)
+def test_a_tracking_server_on_postgresql(mlflow_server_postgres, tmp_path):
+    """The team setup of infra/mlflow: `mlflow server` on a PostgreSQL backend store. Runs, their nesting under
+    a pipeline run, artifacts and tag searches behave as on sqlite."""
+    from mlflow import MlflowClient
+
+    from acot.train import tracking as T
+
+    uri = mlflow_server_postgres
+    check_tracking_uri(uri)
+    parent = T.pipeline_run(uri, "acot/sim", "k1", "pipeline sim", {"benchmark": "sim"})
+    assert T.pipeline_run(uri, "acot/sim", "k1", "pipeline sim", {"benchmark": "sim"}) == parent  # found again
+    run_id = T.start_run(uri, "acot/sim", tmp_path, "train", {"train": {"steps": 4}}, {"stage": "train"}, parent)
+    client = MlflowClient(uri)
+    client.log_metric(run_id, "loss", 1.25, step=4)
+    (tmp_path / "metrics.json").write_text('{"final_step": 4}')
+    T.finish_run(uri, run_id, [(None, tmp_path / "metrics.json")])
+    (found,) = client.search_runs(
+        [client.get_experiment_by_name("acot/sim").experiment_id], "tags.stage = 'train' and metrics.loss < 2"
+    )
+    assert found.info.run_id == run_id and found.info.status == "FINISHED"
+    assert found.data.params["train.steps"] == "4" and found.data.tags["mlflow.parentRunId"] == parent
+    assert [a.path for a in client.list_artifacts(run_id)] == ["metrics.json"]
+    # a resumed run (same run directory) continues the same MLflow run
+    assert T.start_run(uri, "acot/sim", tmp_path, "train", {"train": {"steps": 4}}, {"stage": "train"}) == run_id
