@@ -27,10 +27,14 @@ else
   fi
   UV=("$PY" -m uv)
 fi
-if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c 'import acot, torch, lerobot' >/dev/null 2>&1; then
-  echo "bootstrap: creating .venv from uv.lock (the first run downloads torch, ~3 GB)" >&2
+# Sync the locked .venv only when uv.lock / pyproject.toml changed since the last sync (a stamp in .venv): the
+# check itself costs seconds, which a no-op `scripts/repro` should not pay.
+LOCK_STAMP="$(cat uv.lock pyproject.toml | sha256sum | cut -c1-16)"
+if [ ! -x .venv/bin/python ] || [ "$(cat .venv/.acot-lock 2>/dev/null)" != "$LOCK_STAMP" ]; then
+  [ -x .venv/bin/python ] || echo "bootstrap: creating .venv from uv.lock (the first run downloads torch, ~3 GB)" >&2
+  "${UV[@]}" sync --frozen --quiet
+  echo "$LOCK_STAMP" > .venv/.acot-lock
 fi
-"${UV[@]}" sync --frozen --quiet
 
 export PATH="$ROOT/.venv/bin:$PATH"
 export RAY_USAGE_STATS_ENABLED=0 DVC_NO_ANALYTICS=1 MLFLOW_DISABLE_TELEMETRY=true HF_HUB_OFFLINE=1
