@@ -200,6 +200,7 @@ def test_package_size_is_checked_before_upload(tmp_path):
         check_package_size(tmp_path, limit=2000)
 
 
+@pytest.mark.slow  # a training under `uv run` (~1 min)
 def test_train_under_uv_run_does_not_hang(data, tmp_path):
     """Ray's uv integration would start each worker with `uv run --no-sync` in a fresh, empty environment."""
     uv = shutil.which("uv")
