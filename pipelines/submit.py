@@ -154,9 +154,10 @@ def close_job_run(info) -> None:
 def _close_run(uri: str, run_id: str, status: str, job_status: str) -> None:
     from mlflow import MlflowClient
 
-    client = MlflowClient(uri)
-    client.set_tag(run_id, "ray.job_status", job_status)
-    client.set_terminated(run_id, status=status)
+    from acot.train.tracking import finish_run
+
+    MlflowClient(uri).set_tag(run_id, "ray.job_status", job_status)
+    finish_run(uri, run_id, status=status)
 
 
 def _retry_while_starting(call, timeout_s: float = 90.0):

@@ -109,7 +109,7 @@ class Sweep:
         from acot.train.ray_trainer import runtime_env
         from pipelines.tracking import run_tags, tracking_config
 
-        tracking = tracking_config(self.cfg)
+        self.tracking = tracking = tracking_config(self.cfg)
         self.uri, self.experiment = tracking.tracking_uri, tracking.experiment
         self.tags = run_tags(self.cfg, "sweep")
         address = self.cfg.ray.get("address") if self.cfg.get("ray") else None
@@ -217,9 +217,9 @@ class Sweep:
             "overrides": " ".join(redact(o) for o in self.base),
         }
         tags = {**self.tags, "optuna.study": self.name, "optuna.storage": storage}
-        from pipelines.tracking import parent_run, tracking_config
+        from pipelines.tracking import parent_run
 
-        parent = parent_run(self.cfg, tracking_config(self.cfg), self.tags)  # the command line's mlflow.parent
+        parent = parent_run(self.cfg, self.tracking, self.tags)  # the command line's mlflow.parent
         return study_run(self.uri, self.experiment, self.dir, self.name, settings, tags, parent)
 
     def _report(self) -> dict[str, float]:

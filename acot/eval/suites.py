@@ -9,7 +9,6 @@ from __future__ import annotations
 import difflib
 import importlib
 import importlib.util
-import os
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -59,12 +58,9 @@ def simulator_missing(env: dict[str, Any], timeout_s: float = 120.0) -> str | No
     if not path.is_file():
         return f"rollout.env.python={path} does not exist: point it at the {kind} venv's interpreter"
     # what the rollout's child process imports, in the environment SubprocessEnv gives it
-    from acot.eval.envs.subprocess_env import REPO_ROOT
+    from acot.eval.envs.subprocess_env import child_environment
 
-    child = {k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"}
-    child["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), child.get("PYTHONPATH")]))
-    if env.get("config_path"):
-        child["LIBERO_CONFIG_PATH"] = str(env["config_path"])
+    child = child_environment({"LIBERO_CONFIG_PATH": str(env["config_path"])} if env.get("config_path") else None)
     try:
         done = subprocess.run(
             [str(path), "-c", f"import {package}, acot.eval.envs.subprocess_env"],

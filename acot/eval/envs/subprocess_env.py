@@ -54,6 +54,15 @@ def _read(stream: BinaryIO) -> Any:
     return unpackb(data)
 
 
+def child_environment(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of an env's child process: this one's plus ``extra``, this repository importable, and
+    not this venv (the child is another venv's interpreter)."""
+    env = {**os.environ, **(extra or {})}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+    env.pop("VIRTUAL_ENV", None)
+    return env
+
+
 class SubprocessEnv:
     """A proxy of `factory(**kwargs)` living in a child process of `python`."""
 
@@ -65,9 +74,7 @@ class SubprocessEnv:
             raise ValueError(
                 f"rollout.env.python={python} does not exist; point it at the env's venv interpreter"
             )
-        child_env = {**os.environ, **(env or {})}
-        child_env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), child_env.get("PYTHONPATH")]))
-        child_env.pop("VIRTUAL_ENV", None)
+        child_env = child_environment(env)
         self._proc = subprocess.Popen(
             [str(python), "-m", "acot.eval.envs.subprocess_env", factory, json.dumps(kwargs)],
             stdin=subprocess.PIPE,
