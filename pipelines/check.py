@@ -13,15 +13,14 @@ elsewhere. Every later stage runs through `acot gate --needs train|eval <check.j
 when nothing it needs is missing and otherwise writes placeholders saying why (pipelines/gate.py).
 
 Paths are kept as given (relative to the project), so the verdict, a DVC dependency of every later stage, is the
-same in another clone or a `dvc exp run` copy. The fingerprint (file names and sizes, the metadata's bytes)
-stands in for the dataset, which may be absent and so cannot be a DVC dependency: adding, removing or resizing
+same in another clone or a `dvc exp run` copy. The fingerprint (acot.data.lerobot_files.fingerprint: file names
+and sizes, the metadata's bytes; the one training's resume check uses) stands in for the dataset, which may be absent and so cannot be a DVC dependency: adding, removing or resizing
 files, or editing the metadata, reruns the chain; rewriting a data file in place at the same size does not
 (`dvc repro -f ext_validate@<b>` then).
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from acot.configs import from_dict
+from acot.data.lerobot_files import fingerprint
 from acot.jsonio import write_json
 from pipelines.common import plain, required_path
 
@@ -56,17 +56,6 @@ def dataset_missing(root: Path) -> str | None:
     return None
 
 
-def fingerprint(root: Path) -> str:
-    """Names and sizes of every file, and the bytes of the metadata: cheap, and changes when the data do."""
-    h = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        rel = path.relative_to(root).as_posix()
-        h.update(f"{rel}\0{path.stat().st_size}\n".encode())
-        if rel.startswith("meta/"):
-            h.update(path.read_bytes())
-    return h.hexdigest()[:16]
-
-
 def verdict(cfg: DictConfig) -> dict[str, Any]:
     from acot.eval.suites import simulator_missing
 
@@ -91,7 +80,7 @@ def verdict(cfg: DictConfig) -> dict[str, Any]:
         "missing_for": {"train": train, "eval": train + evaluation},
         "eval": check.eval,
         "dataset": str(root),
-        "dataset_fingerprint": fingerprint(root) if root.is_dir() else None,
+        "dataset_fingerprint": fingerprint(root) if (root / "meta" / "info.json").is_file() else None,
     }
 
 

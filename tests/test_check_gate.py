@@ -32,7 +32,10 @@ def test_a_real_robot_dataset_that_is_there_is_available(tmp_path):
     assert verdict["available"] and verdict["missing"] == [] and verdict["eval"] == "openloop"
     first = verdict["dataset_fingerprint"]
     (root / "data" / "file-001.parquet").write_bytes(b"y")  # new data: a new verdict, so DVC reruns the chain
-    assert _check(tmp_path, "benchmark=agibot_g1", f"dataset={root}", "check.eval=openloop")["dataset_fingerprint"] != first
+    second = _check(tmp_path, "benchmark=agibot_g1", f"dataset={root}", "check.eval=openloop")["dataset_fingerprint"]
+    assert second != first
+    (root / "meta" / "info.json").write_text('{"fps": 20}')  # same size, other metadata: its bytes count
+    assert _check(tmp_path, "benchmark=agibot_g1", f"dataset={root}", "check.eval=openloop")["dataset_fingerprint"] != second
 
 
 def test_what_is_missing_is_listed_with_the_fix(tmp_path, capsys):

@@ -83,3 +83,26 @@ def test_normalizer_roundtrip_and_scale(dataset, mode):
 def test_constant_dimension_passes_through():
     norm = Normalizer.from_stats({"actions": {"mean": [1.0, 0.0], "std": [0.0, 2.0]}})
     np.testing.assert_allclose(norm.normalize("actions", np.array([[1.0, 4.0]])), [[0.0, 2.0]])
+
+
+def test_fingerprint_follows_the_content_not_the_place(dataset, tmp_path):
+    """The digest training's resume check and `acot check` use: a copy elsewhere has the same one; new
+    statistics (metadata bytes, even at the same size) or a resized data file give another."""
+    import shutil
+
+    from acot.data.lerobot_files import fingerprint
+
+    _, root, _ = dataset
+    copy = tmp_path / "elsewhere" / "root"
+    shutil.copytree(root, copy)
+    first = fingerprint(copy)
+    assert fingerprint(root) == first
+    stats = copy / "meta" / "stats.json"
+    text = stats.read_text()
+    digit = next(c for c in text if c.isdigit())
+    stats.write_text(text.replace(digit, str((int(digit) + 1) % 10), 1))  # same size, other bytes
+    second = fingerprint(copy)
+    assert second != first
+    data = next((copy / "data").rglob("*.parquet"))
+    data.write_bytes(data.read_bytes() + b"\0")
+    assert fingerprint(copy) not in (first, second)
