@@ -132,6 +132,9 @@ class SweepConfig:
     evaluate: Evaluate = "auto"  # auto: rollout on simulated benchmarks, openloop on real-robot datasets
     retries: int = 0  # further attempts of a trial that failed (an exception, a killed worker, a NaN loss)
     resume_interrupted: bool = True  # a trial of a stopped sweep runs again, resuming its checkpoints
+    # the report pools complete trials over this parameter (an ablation's seeds): per-task and suite successes
+    # per group of the other parameters, Wilson intervals, which overlap (acot/sweep/pooled.py)
+    pool_over: str | None = None
 
     def __post_init__(self):
         params = {}
@@ -183,6 +186,11 @@ class SweepConfig:
                 if missing:
                     raise ValueError(f"sweep.points: {point} has no value for {missing[0]}")
             object.__setattr__(self, "points", points)
+        if self.pool_over is not None and self.pool_over not in params:
+            raise ValueError(
+                f"sweep.pool_over={self.pool_over!r} is not one of sweep.params ({', '.join(params)}): name the "
+                "parameter whose trials are pooled (e.g. train.seed), or null"
+            )
 
     def study_name(self, benchmark: str) -> str:
         return self.study or f"{benchmark}-{self.space}"

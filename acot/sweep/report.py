@@ -1,6 +1,7 @@
-"""A study's report, ``<study>/report/``: summary.md (every trial), best.yaml (what `acot train @best.yaml`
-takes), and Optuna's plots as PNG: optimisation history, intermediate values, parameter importances,
-parallel coordinates, slices, and the Pareto front of a multi-objective study."""
+"""A study's report, ``<study>/report/``: summary.md (every trial; with ``sweep.pool_over`` the trials pooled
+over that parameter, also as pooled.json), best.yaml (what `acot train @best.yaml` takes), and Optuna's plots
+as PNG: optimisation history, intermediate values, parameter importances, parallel coordinates, slices, and the
+Pareto front of a multi-objective study."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ import optuna
 import yaml
 from optuna.trial import FrozenTrial, TrialState
 
+from acot.jsonio import write_json
 from acot.sweep.config import SweepConfig
+from acot.sweep.pooled import as_json, markdown, pools
 from acot.sweep.space import decode
 from acot.sweep.study import INTERRUPTED, INVALID, finished_chains
 
@@ -61,7 +64,12 @@ def write_report(
         _write_best(best[0], study.study_name, cfg, best_yaml, best_config(best[0]))
     else:
         best_yaml.unlink(missing_ok=True)
-    (out_dir / "summary.md").write_text(_summary(study, cfg, best, skipped))
+    pooled: list[str] = []
+    if cfg.pool_over is not None:
+        found, left_out = pools(study, out_dir.parent, cfg.pool_over)
+        pooled = markdown(found, left_out, cfg.pool_over)
+        write_json(out_dir / "pooled.json", as_json(found, cfg.pool_over))
+    (out_dir / "summary.md").write_text(_summary(study, cfg, best, skipped, pooled))
     summary: dict[str, float] = {f"trials/{k}": v for k, v in counts(study).items()}
     if best:
         for objective, value in zip(cfg.objectives, best[0].values):
@@ -80,7 +88,9 @@ def _write_best(trial: FrozenTrial, study: str, cfg: SweepConfig, path: Path, co
     path.write_text(header + yaml.safe_dump(config, sort_keys=False))
 
 
-def _summary(study: optuna.Study, cfg: SweepConfig, best: list[FrozenTrial], skipped: list[str]) -> str:
+def _summary(
+    study: optuna.Study, cfg: SweepConfig, best: list[FrozenTrial], skipped: list[str], pooled: list[str]
+) -> str:
     names = [o.metric for o in cfg.objectives]
     c = counts(study)
     lines = [
@@ -108,7 +118,7 @@ def _summary(study: optuna.Study, cfg: SweepConfig, best: list[FrozenTrial], ski
             "`best.yaml` holds the first one: `acot train @best.yaml dataset=... stats=... output=...`.",
             "",
         ]
-    lines += ["## All trials", ""]
+    lines += [*pooled, "## All trials", ""]
     header = ["trial", "state", *cfg.params, *names, "minutes", "note"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for trial in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):

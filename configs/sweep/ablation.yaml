@@ -26,3 +26,4 @@ points:
   - {model.variant: ear_iar, train.seed: 3}
 objectives:
   - {metric: eval/success_rate, direction: maximize}
+pool_over: train.seed    # the report's per-variant table: every seed's rollouts added up, Wilson intervals
