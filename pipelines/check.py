@@ -13,9 +13,10 @@ elsewhere. Every later stage runs through `acot gate --needs train|eval <check.j
 when nothing it needs is missing and otherwise writes placeholders saying why (pipelines/gate.py).
 
 Paths are kept as given (relative to the project), so the verdict, a DVC dependency of every later stage, is the
-same in another clone or a `dvc exp run` copy. The fingerprint (acot.data.lerobot_files.fingerprint: file names
-and sizes, the metadata's bytes; the one training's resume check uses) stands in for the dataset, which may be absent and so cannot be a DVC dependency: adding, removing or resizing
-files, or editing the metadata, reruns the chain; rewriting a data file in place at the same size does not
+same in another clone or a `dvc exp run` copy. The fingerprint (acot/data/fingerprint.py, the one training's
+resume check uses: file names and sizes, the metadata's bytes) stands in for the dataset, which may be absent
+and so cannot be a DVC dependency: adding, removing or resizing files, or editing the metadata, reruns the
+chain; rewriting a data file in place at the same size does not
 (`dvc repro -f ext_validate@<b>` then).
 """
 
@@ -29,7 +30,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from acot.configs import from_dict
-from acot.data.lerobot_files import fingerprint
+from acot.data.fingerprint import fingerprint
 from acot.jsonio import write_json
 from pipelines.common import plain, required_path
 

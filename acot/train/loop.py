@@ -21,7 +21,7 @@ import torch
 import torch.distributed as dist
 
 from acot.configs import to_dict
-from acot.data import lerobot_files
+from acot.data.fingerprint import fingerprint
 from acot.data.normalize import Normalizer
 from acot.data.spec import DatasetSpec
 from acot.jsonio import write_json
@@ -65,7 +65,7 @@ class TrainJob:
         return {
             "model": model_config_to_dict(self.model),
             "train": to_dict(self.train),
-            "dataset": lerobot_files.fingerprint(self.dataset),  # its content, wherever it is checked out
+            "dataset": fingerprint(self.dataset),  # its content, wherever it is checked out
         }
 
 

@@ -90,7 +90,7 @@ def test_fingerprint_follows_the_content_not_the_place(dataset, tmp_path):
     statistics (metadata bytes, even at the same size) or a resized data file give another."""
     import shutil
 
-    from acot.data.lerobot_files import fingerprint
+    from acot.data.fingerprint import fingerprint
 
     _, root, _ = dataset
     copy = tmp_path / "elsewhere" / "root"
