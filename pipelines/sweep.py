@@ -158,13 +158,14 @@ class Sweep:
     def _start(self, trial, params: dict[str, Any]):
         import ray
 
+        from acot.sweep import study as S
         from acot.sweep.driver import InvalidTrial
         from acot.sweep.pruning import OptunaPruning
         from acot.sweep.tracking import trial_run
         from pipelines.sweep_trial import TrialTask, run_trial
 
         overrides = [*self.base, *_param_overrides(params), "mlflow.registry=false"]
-        trial_dir = self.dir / f"trial_{trial.user_attrs.get('root', trial.number)}"
+        trial_dir = S.trial_dir(self.dir, trial)
         try:
             self._validate(overrides, trial_dir)
         except InvalidTrial:
@@ -190,6 +191,7 @@ class Sweep:
         build_job(compose([*overrides, f"output={trial_dir / 'run'}"]))
 
     def _close_run(self, trial, result: dict[str, Any] | None) -> None:
+        from acot.sweep import study as S
         from acot.sweep.tracking import finish_trial
 
         run_id = trial.user_attrs.get("mlflow_run_id")
@@ -201,7 +203,7 @@ class Sweep:
         intermediate = None
         if self.sweep.pruner.kind != "none":
             intermediate = (self.sweep.pruner.metric, self.sweep.prune_sign)
-        trial_dir = self.dir / f"trial_{trial.user_attrs.get('root', trial.number)}"
+        trial_dir = S.trial_dir(self.dir, trial)
         artifacts = [(None, trial_dir / "trial.json"), (None, trial_dir / "trial.log")]
         finish_trial(self.uri, run_id, trial, metrics, intermediate, [a for a in artifacts if a[1].is_file()])
 

@@ -21,7 +21,7 @@ from optuna.trial import TrialState
 
 from acot.eval.metrics import wilson_interval
 from acot.sweep.space import decode
-from acot.sweep.study import finished_chains
+from acot.sweep.study import finished_chains, trial_dir
 
 
 @dataclass(frozen=True)
@@ -60,8 +60,7 @@ def pools(study: optuna.Study, study_dir: Path, over: str) -> tuple[list[Pool], 
     for trial in sorted(finished_chains(study).values(), key=lambda t: t.number):
         if trial.state != TrialState.COMPLETE or over not in trial.params:
             continue
-        summary = Path(study_dir) / f"trial_{trial.user_attrs.get('root', trial.number)}" / "eval.json"
-        per_task = _per_task(summary)
+        per_task = _per_task(trial_dir(study_dir, trial) / "eval.json")
         if per_task is None:
             left_out.append(trial.number)
             continue

@@ -218,6 +218,11 @@ def budget_used(study: optuna.Study) -> int:
     return len(chains(study))
 
 
+def trial_dir(study_dir: Path, trial: optuna.Trial | FrozenTrial) -> Path:
+    """A trial's directory: its chain's (``trial_<root>``), so a further attempt resumes the first one's run."""
+    return Path(study_dir) / f"trial_{trial.user_attrs.get('root', trial.number)}"
+
+
 def finished_chains(study: optuna.Study) -> dict[int, FrozenTrial]:
     """Each chain's last attempt, where it is finished and no further attempt is queued or running."""
     done = {}
