@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import signal
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,11 @@ class Sweep:
         self.name = sweep.study_name(str(cfg.benchmark.name))
         self.dir = Path(sweep.dir).expanduser().resolve() / self.name
         self.storage = S.storage_url(sweep, self.dir)
+        self.archive = Path(sweep.archive).expanduser().resolve() / self.name if sweep.archive else None
+        if self.archive is not None:
+            from acot.sweep.archive import check_dest
+
+            check_dest(self.dir, self.archive)
         self.evaluate = _evaluation(cfg, sweep)
         self._check_base()
 
@@ -121,7 +127,7 @@ class Sweep:
                 address,
                 redact(self.storage),
             )
-        with S.driver_lock(self.dir):
+        with S.driver_lock(self.dir), _log_to(self.dir / "sweep.log"):
             self.study = S.load(self.sweep, self.name, self.storage)
             S.check_same_experiment(self.study, self.fingerprint())
             for trial in S.recover(self.study, self.sweep):
@@ -147,10 +153,12 @@ class Sweep:
                 signal.signal(signal.SIGTERM, previous)
                 ray.shutdown()
             summary = self._report()
-        from acot.sweep.tracking import finish_study
+            from acot.sweep.tracking import finish_study
 
-        finish_study(self.uri, self.parent, summary, self.dir / "report")
-        log.info("study %s: %s; report %s", self.name, _counts(summary), self.dir / "report" / "summary.md")
+            finish_study(self.uri, self.parent, summary, self.dir / "report")
+            report = self.dir / "report" / "summary.md"
+            log.info("study %s: %s; report %s", self.name, _counts(summary), report)
+            self._archive()  # the log's last line too
         return 0
 
     # -- trials --------------------------------------------------------------------------------------------
@@ -227,7 +235,19 @@ class Sweep:
     def _report(self) -> dict[str, float]:
         from acot.sweep.report import write_report
 
-        return write_report(self.study, self.sweep, self.dir / "report", self._best_config)
+        summary = write_report(self.study, self.sweep, self.dir / "report", self._best_config)
+        self._archive()
+        return summary
+
+    def _archive(self) -> None:
+        if self.archive is None:
+            return
+        from acot.sweep.archive import export
+
+        try:
+            export(self.dir, self.archive)
+        except (OSError, ValueError) as e:  # the study itself is safe in sweeps/: warn each time, go on
+            log.warning("sweep.archive: could not copy the study's records to %s: %s", self.archive, e)
 
     def _best_config(self, trial) -> dict[str, Any]:
         """best.yaml: the benchmark, the recipe, the command's training overrides and the trial's values, as
@@ -249,6 +269,22 @@ class Sweep:
                 out[key] = value
         out.update({k: decode(v) for k, v in trial.params.items()})
         return out
+
+
+@contextmanager
+def _log_to(path: Path):
+    """The sweep's own lines (study, trial starts and ends) also in the study's directory, across reruns."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    loggers = [logging.getLogger(name) for name in ("pipelines.sweep", "acot.sweep")]
+    for logger in loggers:
+        logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+        handler.close()
 
 
 def redact(text: str) -> str:

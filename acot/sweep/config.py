@@ -135,6 +135,9 @@ class SweepConfig:
     # the report pools complete trials over this parameter (an ablation's seeds): per-task and suite successes
     # per group of the other parameters, Wilson intervals, which overlap (acot/sweep/pooled.py)
     pool_over: str | None = None
+    # a second home for the study's small records (journal, report, per-trial summaries), refreshed after every
+    # trial: <archive>/<study>/, e.g. a directory in git (acot/sweep/archive.py); null: none
+    archive: str | None = None
 
     def __post_init__(self):
         params = {}

@@ -108,7 +108,7 @@ def study(project, mlflow_server):
     base, env, inputs = project
     command = [
         sys.executable, "-m", "pipelines.cli", "sweep", "sweep=states", *BASE, *inputs,
-        f"sweep.dir={base / 'sweeps'}",
+        f"sweep.dir={base / 'sweeps'}", f"sweep.archive={base / 'archive'}",
     ]  # fmt: skip
     study_dir = base / "sweeps" / "sim-states"
     killed = study_dir / "trial_4" / "run" / "checkpoints"
@@ -181,6 +181,24 @@ def test_every_trial_state_and_the_resumed_trial(study):
         json.dumps(p, sort_keys=True) for p in POINTS
     )
     assert not (study["dir"] / "trial_1").exists()  # the invalid combination never started
+
+
+def test_the_archive_holds_the_records_and_the_study(study):
+    """sweep.archive: the journal, report and per-trial summaries copied after every trial; no policies."""
+    archive = study["base"] / "archive" / "sim-states"
+    for record in ("study.journal", "report/summary.md", "trial_0/run/metrics.json"):
+        assert (archive / record).read_bytes() == (study["dir"] / record).read_bytes(), record
+    for trial in (0, 2, 3, 4):  # the invalid trial 1 never started; 5 resumed in 4's directory
+        assert (archive / f"trial_{trial}" / "run" / "config.yaml").is_file(), trial
+    assert {p.parent.name for p in archive.glob("trial_*/trial.json")} == {"trial_0", "trial_2", "trial_4"}
+    assert json.loads((archive / "trial_4" / "run" / "metrics.json").read_text())["final_step"] == 8
+    kept = {p.name for p in archive.rglob("*") if p.is_file()}
+    assert not {"model.safetensors", "trial.log"} & kept and not any(".tmp" in name for name in kept)
+    log = (archive / "sweep.log").read_text()  # both runs of the command, the kill between them
+    assert log.count("study sim-states (grid)") == 2 and "trial 5 (" in log
+    journal = optuna.storages.journal.JournalFileBackend(str(archive / "study.journal"))
+    copy = optuna.load_study(study_name="sim-states", storage=optuna.storages.JournalStorage(journal))
+    assert [t.state for t in copy.trials] == [t.state for t in study["study"].trials]
 
 
 def test_report_and_best_yaml_train_again(study, tmp_path):
