@@ -143,14 +143,25 @@ def test_no_wait_then_status_logs_and_stop(head, data, tmp_path):
     assert logs.returncode == 0
 
 
-@pytest.mark.slow  # ~1.5 min; the sweep itself is tested in CI by tests/sweep/test_sweep_study.py
 def test_submit_a_sweep(head, data, mlflow_server, tmp_path):
-    sweeps = tmp_path / "sweeps"
+    """The CI smoke study (~1.5 min; the whole study with failures, a kill and its resume is -m slow in
+    tests/sweep/test_sweep_study.py): submitted as a job, trials on the cluster's Ray, pruned from rank 0."""
+    sweeps, archive = tmp_path / "sweeps", tmp_path / "archive"
     result = _acot("submit", "--address", head, "--", "sweep", "sweep=smoke", *TINY, *data,
-                   "train.optim.warmup_steps=0", f"sweep.dir={sweeps}", f"mlflow.tracking_uri={mlflow_server}")  # fmt: skip
+                   "train.optim.warmup_steps=0", f"sweep.dir={sweeps}", f"sweep.archive={archive}",
+                   f"mlflow.tracking_uri={mlflow_server}")  # fmt: skip
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     summary = (sweeps / "sim-smoke" / "report" / "summary.md").read_text()
     assert "1 complete, 1 pruned, 0 failed, 2 invalid" in summary, summary
+    import optuna
+
+    journal = optuna.storages.journal.JournalFileBackend(str(archive / "sim-smoke" / "study.journal"))
+    study = optuna.load_study(study_name="sim-smoke", storage=optuna.storages.JournalStorage(journal))
+    states = sorted(t.state.name for t in study.trials)
+    assert states == ["COMPLETE", "FAIL", "FAIL", "PRUNED"], states  # the pruned trial is not COMPLETE
+    (pruned,) = [t for t in study.trials if t.state.name == "PRUNED"]
+    assert pruned.params["train.optim.lr"] == 0.3 and pruned.user_attrs["pruned_at_step"] == 2
+    assert (archive / "sim-smoke" / "report" / "best.yaml").is_file()
     import mlflow
 
     mlflow.set_tracking_uri(mlflow_server)

@@ -212,7 +212,10 @@ def test_unchanged_rerun_does_nothing(project):
     work, env, _, _ = project
     start = time.perf_counter()
     log = _run(["dvc", "repro"], work, env)
-    assert time.perf_counter() - start < 5
+    # dvc's own start plus the two `acot check` runs of ext_check: seconds. The skips asserted below are the
+    # real check; the bound catches work done outside a stage (a slow import, a hash of the data), and leaves
+    # room for a loaded 2-core machine.
+    assert time.perf_counter() - start < 15
     for stage in yaml.safe_load((work / "dvc.yaml").read_text())["stages"]:
         if not stage.startswith("ext_"):
             assert f"Stage '{stage}@{B}' didn't change, skipping" in log

@@ -24,7 +24,9 @@ from optuna.trial import TrialState
 
 from tests.conftest import free_port, wait_http
 
-pytestmark = pytest.mark.timeout(900)
+# Six trainings and two sweep runs (~4 min on 2 cores): -m slow. CI runs the smoke study instead, submitted
+# to a real Ray head (tests/cluster/test_submit.py::test_submit_a_sweep: COMPLETE, PRUNED, invalid, MLflow).
+pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[2]
 # The tiny dataset of tests/train/conftest.py as plain overrides (as tests/train/test_init.py).
@@ -287,7 +289,7 @@ def test_a_second_driver_of_the_same_study_is_refused(study):
         pass
 
 
-@pytest.mark.slow  # a second study (~1.5 min); the RDB bookkeeping itself runs in CI (tests/sweep/test_config.py)
+# a second study (~1.5 min); the RDB bookkeeping itself runs in CI (tests/sweep/test_config.py)
 def test_a_study_on_postgresql(project, postgres):
     """The cluster setup: the study in PostgreSQL, trials' intermediate values written by their training's rank 0
     from Ray workers; the first three points end COMPLETE, FAIL (invalid) and PRUNED as on the journal."""
