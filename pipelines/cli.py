@@ -212,7 +212,9 @@ def main(argv: list[str] | None = None) -> int:
         hint = f" Did you mean {close[0]!r}?" if close else ""
         print(f"acot: unknown command {command!r}.{hint}\n\n{_usage()}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from pipelines.common import LOG_FORMAT
+
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
     module = importlib.import_module(COMMANDS[command][0])
     try:
         overrides = [o for arg in overrides for o in (file_overrides(arg) if arg.startswith("@") else [arg])]

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import hashlib
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +15,8 @@ from acot.configs import from_dict
 from acot.data.spec import DatasetSpec
 from pipelines.gate import placeholder_reason
 from pipelines.schema import strip_unset
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -104,3 +109,22 @@ def weights_digest(policy_dir: Path) -> str:
             while block := f.read(2**24):
                 digest.update(block)
     return digest.hexdigest()
+
+
+@contextmanager
+def log_to_file(path: Path, *names: str) -> Iterator[None]:
+    """While inside, the records of the named loggers (the root's when none is named) also go to ``path``,
+    appended, at INFO and above even where nothing configured logging (a Ray worker)."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    loggers = [logging.getLogger(name) for name in names] or [logging.getLogger()]
+    for logger in loggers:
+        if logger.getEffectiveLevel() > logging.INFO:
+            logger.setLevel(logging.INFO)
+        logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+        handler.close()

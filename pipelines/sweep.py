@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import signal
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ from omegaconf import DictConfig
 
 from acot.configs import from_dict
 from acot.sweep.config import SweepConfig
-from pipelines.common import plain
+from pipelines.common import log_to_file, plain
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +126,8 @@ class Sweep:
                 address,
                 redact(self.storage),
             )
-        with S.driver_lock(self.dir), _log_to(self.dir / "sweep.log"):
+        # the sweep's own lines (study, trial starts and ends) also in the study's directory, across reruns
+        with S.driver_lock(self.dir), log_to_file(self.dir / "sweep.log", "pipelines.sweep", "acot.sweep"):
             self.study = S.load(self.sweep, self.name, self.storage)
             S.check_same_experiment(self.study, self.fingerprint())
             for trial in S.recover(self.study, self.sweep):
@@ -269,22 +269,6 @@ class Sweep:
                 out[key] = value
         out.update({k: decode(v) for k, v in trial.params.items()})
         return out
-
-
-@contextmanager
-def _log_to(path: Path):
-    """The sweep's own lines (study, trial starts and ends) also in the study's directory, across reruns."""
-    handler = logging.FileHandler(path)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    loggers = [logging.getLogger(name) for name in ("pipelines.sweep", "acot.sweep")]
-    for logger in loggers:
-        logger.addHandler(handler)
-    try:
-        yield
-    finally:
-        for logger in loggers:
-            logger.removeHandler(handler)
-        handler.close()
 
 
 def redact(text: str) -> str:

@@ -34,11 +34,11 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
     """-> {"metrics": {"train/...", "val/...", "eval/...": value}, "pruned_at_step", "training_run_id"}."""
     from pipelines import openloop, rollout, train
     from pipelines.cli import compose
+    from pipelines.common import log_to_file
 
     trial_dir = Path(task.trial_dir)
     trial_dir.mkdir(parents=True, exist_ok=True)
-    handler = _log_to(trial_dir / "trial.log")
-    try:
+    with log_to_file(trial_dir / "trial.log"):
         run_dir = trial_dir / "run"
         cfg = compose([*task.overrides, f"output={run_dir}"])
         trained = train.run(cfg, pruning=task.pruning)
@@ -61,9 +61,6 @@ def run_trial(task: TrialTask) -> dict[str, Any]:
             metrics.update({f"eval/{k}": v for k, v in scores.items()})
         write_json(trial_dir / "trial.json", {"overrides": list(task.overrides), **result})
         return result
-    finally:
-        logging.getLogger().removeHandler(handler)
-        handler.close()
 
 
 def _last_validation(run_dir: Path) -> dict[str, float]:
@@ -77,12 +74,3 @@ def _last_validation(run_dir: Path) -> dict[str, float]:
 
 def _number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _log_to(path: Path) -> logging.Handler:
-    handler = logging.FileHandler(path)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    root = logging.getLogger()
-    root.addHandler(handler)
-    root.setLevel(min(root.level or logging.INFO, logging.INFO))
-    return handler

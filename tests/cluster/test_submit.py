@@ -162,6 +162,8 @@ def test_submit_a_sweep(head, data, mlflow_server, tmp_path):
     (pruned,) = [t for t in study.trials if t.state.name == "PRUNED"]
     assert pruned.params["train.optim.lr"] == 0.3 and pruned.user_attrs["pruned_at_step"] == 2
     assert (archive / "sim-smoke" / "report" / "best.yaml").is_file()
+    assert "study sim-smoke (grid)" in (archive / "sim-smoke" / "sweep.log").read_text()  # the sweep's own log
+    assert "trained 4 steps" in (sweeps / "sim-smoke" / "trial_0" / "trial.log").read_text()  # the trial's
     import mlflow
 
     mlflow.set_tracking_uri(mlflow_server)

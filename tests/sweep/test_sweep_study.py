@@ -198,6 +198,7 @@ def test_the_archive_holds_the_records_and_the_study(study):
     assert not {"model.safetensors", "trial.log"} & kept and not any(".tmp" in name for name in kept)
     log = (archive / "sweep.log").read_text()  # both runs of the command, the kill between them
     assert log.count("study sim-states (grid)") == 2 and "trial 5 (" in log
+    assert "trained 8 steps" in (study["dir"] / "trial_0" / "trial.log").read_text()  # each trial's own log
     journal = optuna.storages.journal.JournalFileBackend(str(archive / "study.journal"))
     copy = optuna.load_study(study_name="sim-states", storage=optuna.storages.JournalStorage(journal))
     assert [t.state for t in copy.trials] == [t.state for t in study["study"].trials]
