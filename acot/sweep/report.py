@@ -129,7 +129,13 @@ def _summary(
         minutes = f"{trial.duration.total_seconds() / 60:.1f}" if trial.duration else ""
         note = last_line(str(trial.user_attrs.get("fail_reason", ""))).replace("|", "/")[:200]
         if trial.state == TrialState.PRUNED:
+            # Optuna stores a pruned trial's last intermediate value as its value: the pruner's metric (signed
+            # for the study's direction), not an objective. It goes to the note, in the metric's own sign.
+            values = [""] * len(names)
             note = f"pruned at step {trial.user_attrs.get('pruned_at_step', trial.last_step)}"
+            if trial.last_step is not None:
+                value = trial.intermediate_values[trial.last_step] * cfg.prune_sign
+                note += f" ({cfg.pruner.metric} {value:.4g})"
         attempt = trial.user_attrs.get("attempt", 1)
         label = f"{trial.number}" + (
             f" (attempt {attempt} of {trial.user_attrs.get('root')})" if attempt > 1 else ""
