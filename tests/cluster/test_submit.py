@@ -70,10 +70,17 @@ def _acot(*args: str, timeout: float = 400, **kw) -> subprocess.CompletedProcess
     )  # fmt: skip
 
 
-def test_submit_a_training_and_find_its_outputs_and_mlflow_run(head, data, mlflow_server, tmp_path):
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def submitted_training(head, data, mlflow_server, tmp_path_factory):
+    """A tiny training submitted as a job and followed to its end -> (the `acot submit` result, its output)."""
+    out = tmp_path_factory.mktemp("submitted") / "run"
     result = _acot("submit", "--address", head, "--", "train", *TINY, *data, f"output={out}",
                    f"mlflow.tracking_uri={mlflow_server}")  # fmt: skip
+    return result, out
+
+
+def test_submit_a_training_and_find_its_outputs_and_mlflow_run(head, submitted_training, mlflow_server):
+    result, out = submitted_training
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "trained 4 steps" in result.stdout  # the job's log, streamed here
     metrics = json.loads((out / "metrics.json").read_text())
@@ -85,14 +92,6 @@ def test_submit_a_training_and_find_its_outputs_and_mlflow_run(head, data, mlflo
     assert "loss" in run.data.metrics
     client = mlflow.MlflowClient(mlflow_server)
     assert {"config.yaml", "metrics.json", "policy"} <= {a.path for a in client.list_artifacts(run.info.run_id)}
-    # an evaluation submitted the same way lands on the training run it evaluated
-    dataset = next(d for d in data if d.startswith("dataset="))
-    scored = _acot("submit", "--address", head, "--", "openloop", *TINY[:5], dataset, f"policy={out / 'policy'}",
-                   f"output={tmp_path / 'openloop.json'}", "openloop.stride=10", "train.data.val_fraction=0.25",
-                   f"mlflow.tracking_uri={mlflow_server}")  # fmt: skip
-    assert scored.returncode == 0, scored.stdout[-3000:] + scored.stderr[-2000:]
-    mse = json.loads((tmp_path / "openloop.json").read_text())["mse"]
-    assert client.get_run(run.info.run_id).data.metrics["eval/sim/openloop/mse"] == pytest.approx(mse)
     # the job's metadata: who submitted which command from which commit
     from ray.job_submission import JobSubmissionClient
 
@@ -104,6 +103,22 @@ def test_submit_a_training_and_find_its_outputs_and_mlflow_run(head, data, mlflo
     assert parent.info.run_id == job.metadata["mlflow_run_id"] and parent.info.status == "FINISHED"
     assert parent.data.tags["stage"] == "job" and parent.data.tags["ray.submission_id"] == job.submission_id
     assert parent.data.tags["ray.job_status"] == "SUCCEEDED" and parent.info.run_name == f"job {job.submission_id}"
+
+
+@pytest.mark.slow  # a second job (~25 s); an evaluation landing on its training run is also in tests/train/test_mlflow.py
+def test_an_evaluation_submitted_as_a_job_lands_on_the_training_run(head, submitted_training, data, mlflow_server, tmp_path):  # fmt: skip
+    result, out = submitted_training
+    assert result.returncode == 0, result.stderr[-3000:]
+    dataset = next(d for d in data if d.startswith("dataset="))
+    scored = _acot("submit", "--address", head, "--", "openloop", *TINY[:5], dataset, f"policy={out / 'policy'}",
+                   f"output={tmp_path / 'openloop.json'}", "openloop.stride=10", "train.data.val_fraction=0.25",
+                   f"mlflow.tracking_uri={mlflow_server}")  # fmt: skip
+    assert scored.returncode == 0, scored.stdout[-3000:] + scored.stderr[-2000:]
+    import mlflow
+
+    mse = json.loads((tmp_path / "openloop.json").read_text())["mse"]
+    trained = mlflow.MlflowClient(mlflow_server).get_run(json.loads((out / "metrics.json").read_text())["mlflow_run_id"])
+    assert trained.data.metrics["eval/sim/openloop/mse"] == pytest.approx(mse)
 
 
 def test_a_failing_job_exits_non_zero_with_its_failure(head, data, tmp_path):

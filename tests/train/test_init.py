@@ -3,6 +3,7 @@ before the first step, records the mapping report, and refuses a frozen LLM with
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import mlflow
@@ -41,8 +42,40 @@ def test_a_frozen_llm_without_init_is_refused(dataset, tmp_path, capsys):
     assert "no pi0.5 checkpoint there" in capsys.readouterr().err
 
 
+def test_the_loop_starts_from_the_pi05_checkpoint(make_job, tmp_path):
+    """The loop, in this process: model.init is loaded before the first step, its report written, and a frozen
+    LLM trains on as the checkpoint wrote it; a resumed run restores its own weights instead."""
+    from acot.train.checkpoint import checkpoint_dirs
+    from acot.train.loop import Dist, train
+    from acot.train.resume import INIT_REPORT
+
+    job = make_job(tmp_path / "run", steps=3, eval_every=3, checkpoint={"every": 3, "keep_last": 1})
+    ckpt = lerobot_pi05_state(job.model)
+    save_file(ckpt, str(tmp_path / "pi05.safetensors"))
+    frozen = dataclasses.replace(job.model.freeze, llm=True, embedder=True)
+    model = dataclasses.replace(job.model, init=str(tmp_path / "pi05.safetensors"), freeze=frozen)
+    job = dataclasses.replace(job, model=model)
+
+    result = train(job, Dist())
+    counts = result["init"]
+    assert counts["loaded"] > 0 and counts["new"] > 0
+    assert counts["missing"] == counts["unexpected"] == counts["mismatched"] == 0
+    report = json.loads((tmp_path / "run" / INIT_REPORT).read_text())
+    assert "decoder.experts.llm.layers.0.self_attn.q_proj.weight" in report["loaded"]
+    assert any(name.startswith("guidance.") for name in report["new"])
+    (last,) = checkpoint_dirs(tmp_path / "run" / "checkpoints")
+    weights = load_file(str(last / "model.safetensors"))
+    key = "paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.q_proj.weight"
+    torch.testing.assert_close(
+        weights["decoder.experts.llm.layers.0.self_attn.q_proj.weight"], ckpt["model." + key]
+    )
+    (tmp_path / "run" / INIT_REPORT).unlink()
+    assert train(job, Dist())["steps_this_attempt"] == 0 and not (tmp_path / "run" / INIT_REPORT).exists()
+
+
+@pytest.mark.slow  # a whole `acot train` on a local Ray (~45 s); the loop's part runs in CI above
 @pytest.mark.timeout(600)
-def test_train_starts_from_the_pi05_checkpoint(dataset, tmp_path):
+def test_acot_train_model_init_reaches_the_run_and_its_mlflow_record(dataset, tmp_path):
     root, stats = dataset
     overrides = _overrides(dataset, tmp_path, *FROZEN)
     cfg = compose(overrides)
@@ -54,11 +87,8 @@ def test_train_starts_from_the_pi05_checkpoint(dataset, tmp_path):
     run = tmp_path / "run"
     metrics = json.loads((run / "metrics.json").read_text())
     counts = metrics["init"]["counts"]
-    assert counts["loaded"] > 0 and counts["new"] > 0
-    assert counts["missing"] == counts["unexpected"] == counts["mismatched"] == 0
-    report = json.loads((run / "init_report.json").read_text())
-    assert "decoder.experts.llm.layers.0.self_attn.q_proj.weight" in report["loaded"]
-    assert any(name.startswith("guidance.") for name in report["new"])
+    assert counts["loaded"] > 0 and counts["missing"] == counts["mismatched"] == 0
+    assert (run / "init_report.json").is_file()
     # the frozen LLM is exported as the checkpoint wrote it (its EMA of constant weights is those weights)
     policy = load_file(str(run / "policy" / "model.safetensors"))
     key = "paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.q_proj.weight"

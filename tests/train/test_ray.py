@@ -1,4 +1,5 @@
-"""Ray Train V2 on CPU (gloo): 2 workers, restart-and-resume after an injected fault, global-batch invariance.
+"""Ray Train V2 on CPU (gloo): 2 workers, restart-and-resume after an injected fault, global-batch invariance
+(against one rank in process).
 
 One local Ray instance serves the module; each `fit` still starts its own worker group (~10-30 s here).
 """
@@ -12,6 +13,7 @@ import pytest
 
 from acot.train.checkpoint import checkpoint_dirs
 from acot.train.config import RayConfig
+from acot.train.loop import Dist, train
 from acot.train.ray_trainer import _NOISY_LOGGERS, run_ray_training, runtime_env
 from acot.train.tracking import read_history
 
@@ -64,9 +66,11 @@ def test_injected_fault_restarts_the_group_and_resumes(two_worker_run, make_job,
 
 
 def test_global_batch_is_invariant_to_the_number_of_workers(two_worker_run, make_job, tmp_path):
+    """2 Ray ranks x 1 micro-batch == 1 rank x 2 accumulation steps. The one-rank side runs the same loop in
+    this process (what a 1-worker Ray run calls, at the same thread count) rather than a third worker group."""
     job2, _ = two_worker_run
     job1 = make_job(tmp_path, steps=1, eval_every=1)
-    run_ray_training(job1, RayConfig(num_workers=1, max_failures=0))  # 1 worker x 2 accumulation steps
+    train(job1, Dist())
     first = {name: dict(read_history(j.run_dir)["loss"])[1] for name, j in (("one", job1), ("two", job2))}
     assert first["one"] == pytest.approx(first["two"], rel=1e-5)
 
