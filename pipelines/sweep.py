@@ -142,7 +142,8 @@ class Sweep:
                 self.sweep.parallel,
                 redact(self.storage),
             )
-            ray.init(address=address or "local", runtime_env=runtime_env(), include_dashboard=False)
+            env = runtime_env(local=address is None)
+            ray.init(address=address or "local", runtime_env=env, include_dashboard=False)
             previous = signal.signal(signal.SIGTERM, _interrupt)  # a stopped job / scancel: as Ctrl-C
             try:
                 D.run(self.study, self.sweep, n, D.Callbacks(self._start, self._close_run, self._report))

@@ -48,13 +48,17 @@ def _init_ray(cfg: RayConfig) -> bool:
     if ray.is_initialized():  # a caller that set Ray up itself
         return False
     address = cfg.address or "local"
-    ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False, log_to_driver=True)
+    env = runtime_env(local=cfg.address is None)
+    ray.init(address=address, runtime_env=env, include_dashboard=False, log_to_driver=True)
     return True
 
 
-def runtime_env() -> dict[str, Any]:
+def runtime_env(local: bool = False) -> dict[str, Any]:
     """The job's Ray runtime env: the driver's offline/tracking settings (workers inherit the driver's
-    environment only through it) and a setup hook that quiets Ray's internals."""
+    environment only through it) and a setup hook that quiets Ray's internals. ``local``: for the private Ray
+    this process starts, which no autoscaler drains: Ray Train's preemption watcher would be one more actor
+    process to start per run (seconds of a small machine's start-up, docs/performance.md) with nothing to watch.
+    A cluster (``ray.address=auto``, a job's entrypoint) keeps it."""
     keep = (
         "HF_LEROBOT_HOME",
         "HF_HUB_OFFLINE",
@@ -63,8 +67,11 @@ def runtime_env() -> dict[str, Any]:
         "MUJOCO_GL",
         "ACOT_CONFIG_DIR",  # a sweep's trials compose their configs in Ray workers
     )
+    env_vars = {k: os.environ[k] for k in keep if k in os.environ}
+    if local:
+        env_vars["RAY_TRAIN_ENABLE_PREEMPTION_WATCHER"] = "0"
     return {
-        "env_vars": {k: os.environ[k] for k in keep if k in os.environ},
+        "env_vars": env_vars,
         "worker_process_setup_hook": f"{__name__}.quiet_ray_internals",
     }
 

@@ -21,7 +21,7 @@ from acot.train.tracking import read_history
 @pytest.fixture(scope="module")
 def ray_local(tmp_path_factory):
     ray = pytest.importorskip("ray")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, runtime_env=runtime_env())
+    ray.init(address="local", num_cpus=2, include_dashboard=False, runtime_env=runtime_env(local=True))
     yield
     ray.shutdown()
 
@@ -34,6 +34,14 @@ def test_quieted_loggers_name_real_ray_modules():
         assert importlib.util.find_spec(name) is not None, name
     quiet_ray_internals()
     assert all(logging.getLogger(name).getEffectiveLevel() == logging.ERROR for name in _NOISY_LOGGERS)
+
+
+def test_a_private_ray_turns_the_preemption_watcher_off_and_a_cluster_keeps_it():
+    """By the name Ray Train reads: an upgrade that renames the switch must fail here, not slow every run."""
+    from ray.train.v2._internal.constants import ENABLE_PREEMPTION_WATCHER_ENV_VAR
+
+    assert runtime_env(local=True)["env_vars"][ENABLE_PREEMPTION_WATCHER_ENV_VAR] == "0"
+    assert ENABLE_PREEMPTION_WATCHER_ENV_VAR not in runtime_env()["env_vars"]
 
 
 @pytest.fixture(scope="module")
