@@ -20,6 +20,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from acot.sweep.report import best_trials  # noqa: E402
+from acot.sweep.study import finished_chains, open_storage  # noqa: E402
+
 FINISHED = ("COMPLETE", "PRUNED")
 
 
@@ -29,7 +34,7 @@ def load_study(directory: Path):
     journal = directory / "study.journal"
     if not journal.is_file():
         raise SystemExit(f"{directory} holds no study.journal: give a study directory (sweeps/<study>/)")
-    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(journal)))
+    storage = open_storage(str(journal))
     (summary,) = optuna.get_all_study_summaries(storage)  # one study per directory
     return optuna.load_study(study_name=summary.study_name, storage=storage)
 
@@ -39,12 +44,9 @@ def _key(params: dict[str, Any]) -> str:
 
 
 def _finished(study) -> dict[str, Any]:
-    """params -> the last finished attempt of that grid point."""
-    out = {}
-    for trial in study.trials:
-        if trial.state.name in FINISHED and trial.duration is not None:
-            out[_key(trial.params)] = trial
-    return out
+    """params -> the last attempt of that grid point, where it completed or was pruned (as the report counts)."""
+    chains = finished_chains(study).values()
+    return {_key(t.params): t for t in chains if t.state.name in FINISHED and t.duration is not None}
 
 
 def compare(pruned_study, full_study, cpus_per_trial: float) -> dict[str, Any]:
@@ -53,7 +55,7 @@ def compare(pruned_study, full_study, cpus_per_trial: float) -> dict[str, Any]:
     if missing:
         raise SystemExit(f"the unpruned study lacks finished trials for {missing}: run it to the end first")
     sign = 1 if full_study.directions[0].name == "MAXIMIZE" else -1
-    best = max((t.values[0] for t in full.values() if t.state.name == "COMPLETE"), key=lambda v: sign * v)
+    best = best_trials(full_study)[0].values[0]
     rows, spent, would_cost = [], 0.0, 0.0
     for key, trial in sorted(pruned.items(), key=lambda kv: kv[1].number):
         twin = full[key]

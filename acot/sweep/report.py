@@ -122,16 +122,13 @@ def _summary(
     header = ["trial", "state", *cfg.params, *names, "minutes", "note"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for trial in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):
-        values = (
-            [f"{v:.4g}" for v in trial.values] if trial.values and len(trial.values) == len(names) else []
-        )
-        values += [""] * (len(names) - len(values))
+        # Optuna stores a pruned trial's last intermediate value as its value: the pruner's metric (signed for
+        # the study's direction), not an objective. It goes to the note instead, in the metric's own sign.
+        scored = trial.state != TrialState.PRUNED and trial.values and len(trial.values) == len(names)
+        values = [f"{v:.4g}" for v in trial.values] if scored else [""] * len(names)
         minutes = f"{trial.duration.total_seconds() / 60:.1f}" if trial.duration else ""
         note = last_line(str(trial.user_attrs.get("fail_reason", ""))).replace("|", "/")[:200]
         if trial.state == TrialState.PRUNED:
-            # Optuna stores a pruned trial's last intermediate value as its value: the pruner's metric (signed
-            # for the study's direction), not an objective. It goes to the note, in the metric's own sign.
-            values = [""] * len(names)
             note = f"pruned at step {trial.user_attrs.get('pruned_at_step', trial.last_step)}"
             if trial.last_step is not None:
                 value = trial.intermediate_values[trial.last_step] * cfg.prune_sign
