@@ -41,6 +41,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "stats": ("pipelines.stats", "exact normalisation statistics (state, actions, coarse actions)"),
     "model-info": ("pipelines.model_info", "parameter counts of a model preset, as JSON"),
+    "import-checkpoint": (
+        "pipelines.import_checkpoint",
+        "an openpi / ACoT-VLA JAX checkpoint (orbax params/) -> an acot policy, or a checked pi0.5 model.init",
+    ),
     "train": ("pipelines.train", "train a policy on Ray (DDP/FSDP2), EMA, checkpoints + resume, MLflow"),
     "rollout": (
         "pipelines.rollout",

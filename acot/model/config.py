@@ -21,6 +21,8 @@ TOKENIZERS = ("bytes", "words", "sentencepiece")
 FROZEN_DTYPES = ("bfloat16", "float32")
 CONDITIONINGS = ("none", "object_state")
 INIT_ALLOWANCES = ("missing", "shape_mismatch", "unexpected")
+TIME_PRECISIONS = ("float64", "float32")
+INIT_GLUES = ("independent", "official")
 
 # ids 0..2 are pad / bos / eos, then one id per UTF-8 byte (see tokenizer.ByteTokenizer).
 BYTE_VOCAB_SIZE = 3 + 256
@@ -138,9 +140,18 @@ class IARConfig:
     # learnable_queries; attention_pooling's one query is the mean of the layer's keys)
     num_queries: int | None = None
     num_heads: int = 8
+    # False: the official model, whose IAR pools over every prefix token, padding included (absent cameras,
+    # prompt padding); the prefix pass then computes the padded tokens' K/V as the official one does. True
+    # (ours): padded tokens are left out, so a prompt's padding length does not change the IAR's tokens.
+    mask_padding: bool = True
+    # std of the learned queries' N(0, std) init: 0.02 as the official loader gives every parameter missing
+    # from pi0.5; the official model built from scratch (ACOTConfig.create) draws them N(0, 1)
+    query_init_std: float = 0.02
 
     def __post_init__(self) -> None:
         _check_choice("iar.extractor", self.extractor, EXTRACTORS)
+        if not (isinstance(self.query_init_std, int | float) and self.query_init_std > 0):
+            raise ValueError(f"iar.query_init_std must be a number > 0, got {self.query_init_std!r}.")
         _check_positive(
             "IARConfig",
             kv_downsample_ratio=self.kv_downsample_ratio,
@@ -178,6 +189,12 @@ class FlowConfig:
     time_offset: float = 0.001
     min_period: float = 4e-3
     max_period: float = 4.0
+    # True (ours): steps past the episode end (LeRobot's repeated last frame, flagged *_is_pad) are left out of
+    # both flow losses. False: the official recipe, which trains on the repeated frame like any other.
+    mask_padded_steps: bool = True
+    # the sine-cosine time features: float64 (ours, exact to float32's last bit) or float32 (official, whose
+    # angles of up to ~1570 rad round by ~1e-4 rad)
+    time_precision: str = "float64"
 
     def __post_init__(self) -> None:
         if self.time_beta_alpha <= 0 or self.time_beta_beta <= 0:
@@ -191,6 +208,7 @@ class FlowConfig:
             )
         if not 0 < self.min_period < self.max_period:
             raise ValueError("flow: need 0 < min_period < max_period.")
+        _check_choice("flow.time_precision", self.time_precision, TIME_PRECISIONS)
 
 
 @dataclass(frozen=True)
@@ -296,6 +314,10 @@ class ModelConfig:
     # another shape are errors unless `init_allow` names them: missing, shape_mismatch, unexpected.
     init: str | None = None
     init_allow: tuple[str, ...] = ()
+    # How model.init leaves the new glue (IAR, AGP): `independent` N(0, 0.02) draws with zero biases (ours), or
+    # `official`, as the official loader does for every parameter missing from pi0.5: N(0, 0.02) from one
+    # fixed key, biases included, so glue of the same shape starts identical (official.official_glue_init)
+    init_glue: str = "independent"
 
     @property
     def uses_ear(self) -> bool:
@@ -304,6 +326,11 @@ class ModelConfig:
     @property
     def uses_iar(self) -> bool:
         return self.variant in ("iar", "ear_iar")
+
+    @property
+    def reads_prefix_padding(self) -> bool:
+        """Whether a result depends on the padded prefix tokens' K/V (the official IAR pools over them)."""
+        return self.uses_iar and not self.iar.mask_padding
 
     @property
     def image_tokens(self) -> int:
@@ -351,6 +378,11 @@ class ModelConfig:
             raise ValueError(f"init_allow={list(self.init_allow)}: {unknown} not in {INIT_ALLOWANCES}.")
         if self.init_allow and self.init is None:
             raise ValueError("init_allow relaxes the loading of model.init, which is not set.")
+        _check_choice("init_glue", self.init_glue, INIT_GLUES)
+        if self.init_glue != "independent" and self.init is None:
+            raise ValueError(
+                f"init_glue={self.init_glue!r} is how model.init initialises the glue, and model.init is not set."
+            )
 
     def _validate_iar(self) -> None:
         iar, llm = self.iar, self.llm

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -31,23 +32,40 @@ def interpolate(x: Tensor, noise: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
     return t * noise + (1.0 - t) * x, noise - x
 
 
-def time_embedding(t: Tensor, dim: int, min_period: float, max_period: float) -> Tensor:
-    """Sine-cosine features of scalar times: t [b] -> [b, dim] float32."""
+def time_embedding(t: Tensor, dim: int, min_period: float, max_period: float, precision: str = "float64") -> Tensor:
+    """Sine-cosine features of scalar times: t [b] -> [b, dim] float32.
+
+    The angles reach 2 pi t / min_period (~1570 rad): computed in float32, as officially, they carry rounding
+    errors of ~1e-4 rad, so the float64 default is the more exact of the two (FlowConfig.time_precision)."""
+    if precision == "float32":  # the official posemb_sincos, op for op
+        fraction = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float32)
+        period = min_period * (max_period / min_period) ** fraction
+        angles = t.float()[:, None] * (1.0 / period * 2 * math.pi)[None, :]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
     fraction = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float64)
     period = min_period * (max_period / min_period) ** fraction
     angles = (2.0 * math.pi / period)[None, :] * t.double()[:, None]
     return torch.cat([angles.sin(), angles.cos()], dim=-1).float()
 
 
-def euler_sample(velocity: Callable[[Tensor, Tensor], Tensor], noise: Tensor, steps: int) -> Tensor:
-    """Integrate from t = 1 (noise [b, n, a]) to t = 0 in `steps` equal Euler steps."""
+def euler_sample(
+    velocity: Callable[[Tensor, Tensor], Tensor], noise: Tensor, steps: int, precision: str = "float64"
+) -> Tensor:
+    """Integrate from t = 1 (noise [b, n, a]) to t = 0 in `steps` equal Euler steps.
+
+    Step i runs at t = 1 - i / steps, computed exactly (`precision` float64) or, as the official loop does,
+    by adding dt to a float32 clock (float32: t drifts by ~1e-7, which the time features' highest frequency
+    turns into ~1e-4 rad)."""
     if steps < 1:
         raise ValueError(f"need at least one denoising step, got {steps}.")
     x = noise
     dt = -1.0 / steps
+    clock = np.float32(1.0)  # the official float32 clock, on the host (no device sync)
     for i in range(steps):
-        t = torch.full((noise.shape[0],), 1.0 + i * dt, device=noise.device, dtype=torch.float32)
+        value = float(clock) if precision == "float32" else 1.0 + i * dt
+        t = torch.full((noise.shape[0],), value, device=noise.device, dtype=torch.float32)
         x = x + dt * velocity(x, t)
+        clock = clock + np.float32(dt)
     return x
 
 
@@ -66,7 +84,8 @@ class FlowHead(nn.Module):
 
     def embed(self, x_t: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
         """x_t [b, n, a], t [b] -> tokens [b, n, w], adaRMS condition [b, w]."""
-        features = time_embedding(t, self.in_proj.out_features, self.cfg.min_period, self.cfg.max_period)
+        cfg = self.cfg
+        features = time_embedding(t, self.in_proj.out_features, cfg.min_period, cfg.max_period, cfg.time_precision)
         cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(features))))
         return self.in_proj(x_t), cond
 

@@ -10,7 +10,8 @@ width, so they are one module built from a query component and a width:
 - `learnable_queries`: `num_queries` learned queries per layer (mean over them), width heads * head_dim.
 - `attention_pooling`: the query is the (masked) mean of the layer's keys, width heads * head_dim.
 
-Unlike the official code, padded prefix tokens (absent cameras, prompt padding) are masked out here.
+Unlike the official code, padded prefix tokens (absent cameras, prompt padding) are masked out here, unless
+`iar.mask_padding=false` restores the official pooling over every prefix token.
 """
 
 from __future__ import annotations
@@ -46,15 +47,16 @@ class GroupedLinear(nn.Module):
 
 
 class LearnedQueries(nn.Module):
-    def __init__(self, depth: int, num_queries: int, dim: int):
+    def __init__(self, depth: int, num_queries: int, dim: int, init_std: float = 0.02):
         super().__init__()
+        self.init_std = init_std
         self.queries = nn.Parameter(torch.empty(depth, num_queries, dim))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        nn.init.normal_(self.queries, std=0.02)
+        nn.init.normal_(self.queries, std=self.init_std)
 
-    def forward(self, keys: Tensor, mask: Tensor) -> Tensor:  # -> [L, q, d], shared by the batch
+    def forward(self, keys: Tensor, mask: Tensor | None) -> Tensor:  # -> [L, q, d], shared by the batch
         # Through a view: its backward hands the parameter a gradient in the parameter's own strides. Used
         # bare, the batch-broadcast einsum returns one strided (64, 1, 1) for a [L, 1, d] parameter, which
         # DDP's gradient bucket (64, 64, 1) flags as "Grad strides do not match bucket view strides".
@@ -64,7 +66,9 @@ class LearnedQueries(nn.Module):
 
 
 class MeanKeyQuery(nn.Module):
-    def forward(self, keys: Tensor, mask: Tensor) -> Tensor:  # keys [b, L, T, d], mask [b, T] -> [b, L, 1, d]
+    def forward(self, keys: Tensor, mask: Tensor | None) -> Tensor:  # keys [b, L, T, d], mask [b, T] -> [b, L, 1, d]
+        if mask is None:  # every token, padding included (official)
+            return keys.mean(dim=2, keepdim=True)
         weights = mask.to(keys.dtype)[:, None, :, None]
         return (keys * weights).sum(dim=2, keepdim=True) / weights.sum(dim=2, keepdim=True).clamp(min=1.0)
 
@@ -89,8 +93,8 @@ class LayerwiseExtractor(nn.Module):
         self.v_proj = GroupedLinear(groups, group_size, kv_dim, attn_dim)
         self.out_proj = GroupedLinear(groups, group_size, attn_dim, out_dim)
 
-    def forward(self, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:
-        """keys, values [b, L, T, d], mask [b, T] -> Z_im [b, L, out_dim]."""
+    def forward(self, keys: Tensor, values: Tensor, mask: Tensor | None) -> Tensor:
+        """keys, values [b, L, T, d], mask [b, T] (None: attend to every token) -> Z_im [b, L, out_dim]."""
 
         def heads(x: Tensor) -> Tensor:  # [b, L, n, D] -> [b, L, h, n, D / h]
             return x.unflatten(-1, (self.num_heads, -1)).transpose(2, 3)
@@ -98,21 +102,22 @@ class LayerwiseExtractor(nn.Module):
         q = self.q_proj(self.query(keys, mask))  # [b or none, L, q, D]
         q = heads(q.expand(keys.shape[0], *q.shape[-3:]))  # batch broadcast after projecting, not before
         k, v = heads(self.k_proj(keys)), heads(self.v_proj(values))
-        pooled = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, None, :])
+        attn_mask = None if mask is None else mask[:, None, None, None, :]
+        pooled = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
         pooled = pooled.mean(dim=3).flatten(2)  # mean over queries -> [b, L, D]
         return self.out_proj(pooled[:, :, None, :])[:, :, 0, :]
 
 
+def _learned_queries(cfg: ModelConfig) -> LearnedQueries:
+    return LearnedQueries(cfg.llm.depth, cfg.iar.queries, cfg.llm.head_dim, cfg.iar.query_init_std)
+
+
 def _downsample(cfg: ModelConfig) -> tuple[nn.Module, int]:
-    return LearnedQueries(cfg.llm.depth, cfg.iar.queries, cfg.llm.head_dim), (
-        cfg.llm.head_dim // cfg.iar.kv_downsample_ratio
-    )
+    return _learned_queries(cfg), cfg.llm.head_dim // cfg.iar.kv_downsample_ratio
 
 
 def _learnable_queries(cfg: ModelConfig) -> tuple[nn.Module, int]:
-    return LearnedQueries(
-        cfg.llm.depth, cfg.iar.queries, cfg.llm.head_dim
-    ), cfg.iar.num_heads * cfg.llm.head_dim
+    return _learned_queries(cfg), cfg.iar.num_heads * cfg.llm.head_dim
 
 
 def _attention_pooling(cfg: ModelConfig) -> tuple[nn.Module, int]:
@@ -139,10 +144,11 @@ class ImplicitActionReasoner(nn.Module):
             num_heads=cfg.iar.num_heads,
             out_dim=cfg.action_expert.width,
         )
+        self.mask_padding = cfg.iar.mask_padding
 
     def forward(self, cache: KVCache, prefix_mask: Tensor) -> Tensor:
         """Prefix cache [L, b, g, T, d] and mask [b, T] -> Z_im [b, L, w_act]."""
         # K/V heads are averaged (the official model has one, g = 1); layers move next to the batch.
         keys = cache.keys.mean(dim=2).transpose(0, 1)  # [b, L, T, d]
         values = cache.values.mean(dim=2).transpose(0, 1)
-        return self.extractor(keys, values, prefix_mask)
+        return self.extractor(keys, values, prefix_mask if self.mask_padding else None)

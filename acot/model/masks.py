@@ -29,6 +29,22 @@ def prefix_attention_mask(prefix_mask: Tensor) -> Tensor:
     return prefix_mask[:, None, :].expand(-1, t, -1)
 
 
+# The official attention's fill for masked logits (big_vision's gemma); finite, so a row with no valid key
+# becomes a uniform average over all keys rather than NaN
+_BIG_NEG = -2.3819763e38
+
+
+def padded_prefix_attention_mask(prefix_mask: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+    """The official prefix mask, as an additive float mask [b, T, T]: valid queries attend to the valid
+    prefix; padded queries have no valid key, so they average the values of every key uniformly.
+
+    Used only where the padded tokens' K/V are read (the official IAR, `iar.mask_padding=false`): otherwise
+    `prefix_attention_mask`, whose valid rows are the same.
+    """
+    valid = prefix_mask[:, :, None] & prefix_mask[:, None, :]  # [b, T, T]
+    return torch.zeros(valid.shape, dtype=dtype, device=prefix_mask.device).masked_fill(~valid, _BIG_NEG)
+
+
 def suffix_attention_mask(prefix_mask: Tensor, stream_lengths: Sequence[int]) -> Tensor:
     """Stream queries over [prefix cache | streams]: [b, T] -> [b, S, T + S], S = sum(stream_lengths)."""
     b = prefix_mask.shape[0]
@@ -57,9 +73,11 @@ def joint_attention_mask(prefix_mask: Tensor, stream_lengths: Sequence[int]) -> 
     return torch.cat([prefix_rows, suffix_attention_mask(prefix_mask, stream_lengths)], dim=1)
 
 
-def prefix_positions(prefix_mask: Tensor) -> Tensor:
-    """[b, T] -> [b, T] long: index among valid tokens (padding repeats its neighbour's index)."""
-    return (prefix_mask.long().cumsum(dim=1) - 1).clamp(min=0)
+def prefix_positions(prefix_mask: Tensor, clamp: bool = True) -> Tensor:
+    """[b, T] -> [b, T] long: index among valid tokens (padding repeats its neighbour's index). Padding before
+    the first valid token is at -1 officially, at 0 with `clamp` (only padded tokens' K/V see the difference)."""
+    positions = prefix_mask.long().cumsum(dim=1) - 1
+    return positions.clamp(min=0) if clamp else positions
 
 
 def suffix_positions(prefix_mask: Tensor, stream_lengths: Sequence[int]) -> Tensor:

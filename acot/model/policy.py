@@ -36,7 +36,13 @@ from acot.model.flow import FlowHead, euler_sample, interpolate, sample_time
 from acot.model.freeze import apply_freeze
 from acot.model.gemma import KVCache, MultiExpertGemma
 from acot.model.iar import ImplicitActionReasoner
-from acot.model.masks import prefix_attention_mask, prefix_positions, suffix_attention_mask, suffix_positions
+from acot.model.masks import (
+    padded_prefix_attention_mask,
+    prefix_attention_mask,
+    prefix_positions,
+    suffix_attention_mask,
+    suffix_positions,
+)
 from acot.model.observation import Observation
 from acot.model.vlm import VLM, Prefix
 
@@ -96,10 +102,11 @@ class ACoTPolicy(nn.Module):
     def encode_prefix(self, obs: Observation) -> tuple[Prefix, KVCache]:
         prefix = self.vlm(obs)
         mask = prefix.mask
-        cache = self.decoder.prefill(
-            "llm", prefix.tokens, prefix_attention_mask(mask), prefix_positions(mask)
-        )
-        return prefix, cache
+        if self.cfg.reads_prefix_padding:  # the padded tokens' K/V matter: compute them as officially
+            attn, positions = padded_prefix_attention_mask(mask), prefix_positions(mask, clamp=False)
+        else:
+            attn, positions = prefix_attention_mask(mask), prefix_positions(mask)
+        return prefix, self.decoder.prefill("llm", prefix.tokens, attn, positions)
 
     def run_suffix(
         self, streams: dict[str, Stream], cache: KVCache, prefix_mask: Tensor
@@ -157,6 +164,8 @@ class ACoTPolicy(nn.Module):
         valid steps)."""
         cfg = self.cfg
         self._check_targets(obs, actions, coarse_actions, noise_draws, extras)
+        if not cfg.flow.mask_padded_steps:  # official: the repeated last frame is a target like any other
+            action_is_pad = coarse_is_pad = None
         prefix, cache = self.encode_prefix(obs)
         guides, reading = self.read_prefix(prefix, cache, extras)
 
@@ -278,11 +287,12 @@ class ACoTPolicy(nn.Module):
                 )
                 return head.velocity(hidden[stream])
 
-            out["coarse_actions"] = euler_sample(coarse_velocity, coarse_noise, ear_steps)
+            out["coarse_actions"] = euler_sample(coarse_velocity, coarse_noise, ear_steps, cfg.flow.time_precision)
             guides["explicit"] = self.ear.guide(out["coarse_actions"])
         if noise is None:
             noise = torch.randn(b, cfg.action_horizon, cfg.action_dim, device=device)
-        out["actions"] = euler_sample(self._action_velocity(cache, prefix.mask, guides), noise, action_steps)
+        velocity = self._action_velocity(cache, prefix.mask, guides)
+        out["actions"] = euler_sample(velocity, noise, action_steps, cfg.flow.time_precision)
         return out
 
     def _action_velocity(

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from acot.model.config import (
     BYTE_VOCAB_SIZE,
     WORD_VOCAB_SIZE,
+    FlowConfig,
     FreezeConfig,
     GemmaConfig,
     IARConfig,
@@ -70,7 +71,29 @@ def tiny() -> ModelConfig:
     )
 
 
-PRESETS: dict[str, Callable[[], ModelConfig]] = {"tiny": tiny, "small": small, "full": full}
+def parity() -> ModelConfig:
+    """The official model at the parity harness's small shape (benchmarks/parity_official.py): openpi's
+    `dummy` Gemma at depth 6 for the LLM and both experts, SigLIP S/16 at 64 px, a 1024-token vocabulary, the
+    official camera names and the switches that restore the official computation (docs/model.md)."""
+    gemma = GemmaConfig(width=64, depth=6, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16)
+    return ModelConfig(
+        action_dim=8,
+        state_dim=8,
+        state_mode="discrete",
+        image_keys=("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"),
+        image_size=64,
+        max_token_len=12,
+        tokenizer=TokenizerConfig(kind="sentencepiece", vocab_size=1024),
+        vision=VisionConfig(patch_size=16, width=384, depth=12, mlp_dim=1536, num_heads=6),
+        llm=gemma,
+        ear_expert=gemma,
+        action_expert=gemma,
+        iar=IARConfig(num_heads=8, mask_padding=False),
+        flow=FlowConfig(mask_padded_steps=False, time_precision="float32"),
+    )
+
+
+PRESETS: dict[str, Callable[[], ModelConfig]] = {"tiny": tiny, "small": small, "full": full, "parity": parity}
 
 
 def get_preset(name: str) -> ModelConfig:

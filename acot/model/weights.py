@@ -203,7 +203,8 @@ def _destinations(key: str, ours: dict[str, torch.Tensor]) -> list[str] | None:
 def init_from_pi05(
     model: nn.Module, path: str | Path, allow: Collection[str] = (), check_only: bool = False
 ) -> Pi05LoadReport:
-    """Copy a pi0.5 checkpoint (`model.safetensors` file or a directory holding one) into `model`.
+    """Copy a pi0.5 checkpoint (`model.safetensors` file or a directory holding one; or openpi's JAX pi0 /
+    pi0.5 orbax `params/` directory, acot/model/official.py) into `model`.
 
     Strict by default: our parameters the checkpoint lacks raise unless `allow` has "missing", checkpoint keys
     with no destination unless "unexpected", shape mismatches (e.g. a different action_dim or image size)
@@ -211,12 +212,32 @@ def init_from_pi05(
     ``check_only`` (the mapping from the file's header alone; the model may be on the meta device). The file is
     memory-mapped and read tensor by tensor. Skipped parameters keep their current initialisation.
     """
+    from acot.model.orbax import is_orbax_checkpoint
+
     path = Path(path).expanduser()
+    if is_orbax_checkpoint(path):  # openpi's own JAX pi0 / pi0.5 (acot/model/official.py)
+        from acot.model.official import init_from_openpi
+
+        report = init_from_openpi(model, str(path), allow, check_only)
+    else:
+        report = _init_from_lerobot_pi05(model, path, allow, check_only)
+    if not check_only and getattr(model, "cfg", None) is not None and model.cfg.init_glue == "official":
+        from acot.model.official import official_glue_init
+
+        official_glue_init(model)
+    return report
+
+
+def _init_from_lerobot_pi05(
+    model: nn.Module, path: Path, allow: Collection[str], check_only: bool
+) -> Pi05LoadReport:
+    """LeRobot's PyTorch pi05 (model.safetensors), by the PI05_RULES prefixes."""
     if path.is_dir():
         path = path / WEIGHTS_FILE
     if not path.is_file():
         raise FileNotFoundError(
-            f"no pi0.5 checkpoint at {str(path)!r}: give LeRobot's pi05 model.safetensors."
+            f"no pi0.5 checkpoint at {str(path)!r}: give LeRobot's pi05 model.safetensors or openpi's orbax "
+            "params/ directory."
         )
     ours = dict(model.named_parameters())
     report = Pi05LoadReport(new=[n for n in ours if n.startswith(NEW_PREFIXES)])

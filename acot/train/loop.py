@@ -93,11 +93,13 @@ class NonFiniteLoss(RuntimeError):
 def check_init(model: ModelConfig) -> None:
     """A model whose LLM is frozen must start from pretrained weights: a frozen random LLM is never intended."""
     if model.init is not None:
+        from acot.model.orbax import is_orbax_checkpoint
+
         path = Path(model.init).expanduser()
-        if not (path.is_file() or (path / "model.safetensors").is_file()):
+        if not (path.is_file() or (path / "model.safetensors").is_file() or is_orbax_checkpoint(path)):
             raise ValueError(
                 f"model.init={model.init}: no pi0.5 checkpoint there; give LeRobot's pi05 model.safetensors "
-                "or the directory holding it (docs/model.md)"
+                "(or the directory holding it), or openpi's JAX orbax params/ directory (docs/model.md)"
             )
         from acot.model.weights import init_from_pi05
 
