@@ -103,7 +103,7 @@ def test_official_glue_init_gives_same_shaped_glue_the_same_values():
     g = policy.guidance
     assert "guidance.explicit_attn" in names and "iar.extractor.q_proj" in names
     # explicit and implicit cross-attention have the same shapes here: identical, biases included
-    for (na, a), (nb, b) in zip(g.explicit_attn.named_parameters(), g.implicit_attn.named_parameters()):
+    for (na, a), (_, b) in zip(g.explicit_attn.named_parameters(), g.implicit_attn.named_parameters()):
         assert torch.equal(a, b), na
     assert g.explicit_attn.q_proj.bias.abs().sum() > 0  # biases are drawn too, not zero
     extractor = policy.iar.extractor
