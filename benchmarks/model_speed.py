@@ -63,7 +63,8 @@ class Bench:
 
 def make_bench(cfg: ModelConfig, args: argparse.Namespace, device: torch.device) -> Bench:
     torch.manual_seed(0)
-    policy = ACoTPolicy(cfg).to(device)
+    with torch.device(device):  # initialised where it runs: a full-size init on the host takes minutes
+        policy = ACoTPolicy(cfg)
     on_gpu = device.type == "cuda"
     if on_gpu:
         cast_frozen(policy, torch.bfloat16)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-def build_runner(preset: str | None, policy: str | None, action_steps: int, ear_steps: int):
+def build_runner(preset: str | None, policy: str | None, action_steps: int, ear_steps: int, compile_mode: str = "none"):
     import torch
 
     from acot.data.normalize import Normalizer
@@ -41,7 +41,7 @@ def build_runner(preset: str | None, policy: str | None, action_steps: int, ear_
             image_fix="none",
         ),
     )
-    inference = InferenceConfig(action_steps=action_steps, ear_steps=ear_steps, device="cpu")
+    inference = InferenceConfig(action_steps=action_steps, ear_steps=ear_steps, device="cpu", compile=compile_mode)
     if policy is not None:
         return PolicyRunner.from_dir(policy, spec, inference), spec
     torch.manual_seed(0)
@@ -60,6 +60,8 @@ def build_runner(preset: str | None, policy: str | None, action_steps: int, ear_
         action_steps=action_steps,
         ear_steps=ear_steps,
     )
+    if compile_mode != "none":
+        runner.compile(compile_mode)  # as PolicyRunner.from_dir does: warmed up before the server starts
     return runner, spec
 
 
@@ -75,6 +77,7 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=128, help="side of the images the client sends")
     parser.add_argument("--action-steps", type=int, default=10)
     parser.add_argument("--ear-steps", type=int, default=10)
+    parser.add_argument("--compile", default="none", help="serve.inference.compile: none | default | graphs")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
 
@@ -86,7 +89,7 @@ def main() -> None:
     from acot.serve.server import PolicyServer, ServerConfig
 
     torch.set_num_threads(args.threads)
-    runner, _ = build_runner(args.preset, args.policy, args.action_steps, args.ear_steps)
+    runner, _ = build_runner(args.preset, args.policy, args.action_steps, args.ear_steps, args.compile)
     rng = np.random.default_rng(0)
     size = args.image_size
     round_trip, server_ms = [], []
@@ -112,6 +115,7 @@ def main() -> None:
         "variant": runner.cfg.variant,
         "action_steps": args.action_steps,
         "ear_steps": args.ear_steps,
+        "compile": args.compile,
         "chunk": [runner.cfg.action_horizon, runner.spec.action_space.dim],
         "torch_threads": args.threads,
         "cpu": platform.processor() or platform.machine(),

@@ -10,6 +10,7 @@ exactly as `acot serve` would serve it (`serve.inference`, `serve.safety`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -172,10 +173,17 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     if rollout.method == "policy":
         policy_dir, training = resolve_policy(cfg)
         inference, safety = policy_settings(cfg)
+        if inference.compile != "none":  # the policy actor's fixed batch shape compiles at load too
+            warm = tuple(sorted({*inference.warmup_batches, rollout.batch_rows}))
+            inference = dataclasses.replace(inference, warmup_batches=warm)
         policy = PolicySource(str(policy_dir), spec, inference, safety)
+        # how it runs, not what it computes, stays out of the fingerprint (eager: as before the option existed)
+        settings = {k: v for k, v in to_dict(inference).items() if k not in ("device", "warmup_batches")}
+        if settings["compile"] == "none":
+            del settings["compile"]
         fingerprint.update(
             policy={"dir": str(policy_dir), "sha256": weights_digest(policy_dir)},
-            inference={k: v for k, v in to_dict(inference).items() if k != "device"},
+            inference=settings,
             safety=to_dict(safety),
             batch_rows=rollout.batch_rows,
         )

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,12 +50,23 @@ class InferenceConfig:
     ear_steps: int = 10
     device: str = "auto"  # auto: cuda when available, else cpu
     seed: int = 0  # seeds the noise of requests that bring no seed of their own (the server path)
+    # the denoising step: none (eager) | default (torch.compile) | graphs (CUDA graphs); acot/model/sampler.py
+    compile: str = "none"
+    # batch sizes compiled at load (the server's 1; a batched rollout adds its worker count), so that no
+    # request pays for a compilation
+    warmup_batches: tuple[int, ...] = (1,)
 
     def __post_init__(self):
+        from acot.model.sampler import COMPILE_MODES
+
         if self.action_steps < 1 or self.ear_steps < 1:
             raise ValueError(
                 f"inference.action_steps and ear_steps must be >= 1, got {self.action_steps}, {self.ear_steps}"
             )
+        if self.compile not in COMPILE_MODES:
+            raise ValueError(f"inference.compile={self.compile!r}; use one of {COMPILE_MODES}")
+        if any(not isinstance(n, int) or n < 1 for n in self.warmup_batches):
+            raise ValueError(f"inference.warmup_batches={list(self.warmup_batches)}: batch sizes >= 1")
         if self.device != "auto" and not self.device.startswith(("cpu", "cuda", "mps")):
             raise ValueError(f"inference.device={self.device!r}; use auto, cpu, cuda or cuda:<n>")
 
@@ -98,6 +110,10 @@ class PolicyRunner:
         self.action_steps, self.ear_steps = action_steps, ear_steps
         self.device = torch.device(device)
         self._rng = np.random.default_rng(seed)  # seeds of requests that bring none (the server path)
+        # Every model call runs on this one thread: CPU kernels (ATen's OpenMP regions, inductor's compiled
+        # ones) ran 2-5x slower when called from another thread than the one that ran them first, as the
+        # server's connection threads did (docs/performance.md).
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="acot-policy")
 
     @classmethod
     def from_dir(
@@ -113,7 +129,7 @@ class PolicyRunner:
         inference = inference or InferenceConfig()
         device = inference.resolved_device()
         model, model_cfg, norm_stats = load_policy(policy_dir, device=device)
-        return cls(
+        runner = cls(
             model,
             model_cfg,
             Normalizer.from_stats(norm_stats),
@@ -124,6 +140,32 @@ class PolicyRunner:
             device=device,
             seed=inference.seed,
         )
+        if inference.compile != "none":
+            runner.compile(inference.compile, inference.warmup_batches)
+        return runner
+
+    def compile(self, mode: str, warmup_batches: Sequence[int] = (1,)) -> dict[int, float]:
+        """Compile the denoising step (acot/model/sampler.py) and run one chunk per batch size, so requests
+        of those sizes find it compiled. -> seconds of each warm-up."""
+        import time
+
+        self.model.compile_sampler(mode)
+        seconds = {}
+        for batch in warmup_batches:
+            start = time.perf_counter()
+            self.infer_batch([self.dummy_observation()] * batch, seeds=list(range(batch)))
+            seconds[batch] = time.perf_counter() - start
+            logger.info("compile=%s: batch %d compiled in %.1f s", mode, batch, seconds[batch])
+        return seconds
+
+    def dummy_observation(self) -> dict[str, Any]:
+        """A valid request of the model's shapes (black images, zero state)."""
+        side = self.cfg.image_size
+        obs: dict[str, Any] = {k: np.zeros((side, side, 3), np.uint8) for k in self.cfg.image_keys}
+        if self.uses_state:
+            obs[STATE] = np.asarray(self.normalizer.offset["state"], np.float32).copy()
+        obs[PROMPT] = "warm up"
+        return obs
 
     # -- the interface ------------------------------------------------------------------------------
 
@@ -152,7 +194,6 @@ class PolicyRunner:
     def infer(self, obs: Mapping[str, Any], seed: int | None = None) -> dict[str, Any]:
         return self.infer_batch([obs], None if seed is None else [seed])[0]
 
-    @torch.no_grad()
     def infer_batch(
         self,
         observations: Sequence[Mapping[str, Any]],
@@ -170,6 +211,15 @@ class PolicyRunner:
         if seeds is None:
             seeds = self._rng.integers(0, 2**62, size=len(observations)).tolist()
         assert len(seeds) == len(observations)
+        threads = torch.get_num_threads()  # the caller's setting (per thread under OpenMP) holds there too
+        return self._thread.submit(self._infer_batch, observations, seeds, pad_to, threads).result()
+
+    @torch.no_grad()
+    def _infer_batch(
+        self, observations: Sequence[Mapping[str, Any]], seeds: Sequence[int], pad_to: int | None, threads: int
+    ) -> list[dict[str, Any]]:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         checked = [self._check(obs, i) for i, obs in enumerate(observations)]
         n = len(checked)
         if pad_to is not None and pad_to > n:

@@ -64,6 +64,7 @@ class ACoTPolicy(nn.Module):
         self.iar = ImplicitActionReasoner(cfg) if cfg.uses_iar else None
         self.guidance = build_guidance(cfg)
         self.conditioning = build_conditioning(cfg)
+        self._velocity_fn: Callable[..., Tensor] | None = None  # compile_sampler's, else stream_velocity
         late = self.conditioning.late_init()
         _init_weights(self, skip=late)
         for module in late:  # as if built after the rest: the construction draws, then the init
@@ -270,39 +271,66 @@ class ACoTPolicy(nn.Module):
     ) -> dict[str, Tensor]:
         """One prefix pass; the IAR once; EAR Euler steps, then action Euler steps, all on the same cache.
         -> `actions` [b, H, a], with the EAR `coarse_actions` [b, H_ref, a], and the conditioning's outputs
-        (object_state: its estimate of the environment state `env_state` [b, e]), all in normalised space."""
+        (object_state: its estimate of the environment state `env_state` [b, e]), all in normalised space.
+
+        Each Euler step is one call of `self.stream_velocity` (compiled by `compile_sampler`), whose inputs
+        keep their shapes from step to step: the masks and positions are built once per chunk here."""
         cfg, b = self.cfg, obs.batch_size
         device = obs.tokenized_prompt.device
         prefix, cache = self.encode_prefix(obs)
         guides, reading = self.read_prefix(prefix, cache, None)
         out: dict[str, Tensor] = dict(reading.outputs)
+        velocity = self._velocity_fn or self.stream_velocity
         if self.ear is not None:
-            head, stream = self.ear.head, self.ear.stream
             if coarse_noise is None:
                 coarse_noise = torch.randn(b, cfg.ref_horizon, cfg.action_dim, device=device)
+            mask, positions = self._suffix_layout(prefix.mask, cfg.ref_horizon)
 
             def coarse_velocity(x: Tensor, t: Tensor) -> Tensor:
-                hidden = self.run_suffix(
-                    {stream: self.fed(stream, head.embed(x, t), guides)}, cache, prefix.mask
-                )
-                return head.velocity(hidden[stream])
+                return velocity("ear", x, t, cache.keys, cache.values, mask, positions, guides)
 
             out["coarse_actions"] = euler_sample(coarse_velocity, coarse_noise, ear_steps, cfg.flow.time_precision)
             guides["explicit"] = self.ear.guide(out["coarse_actions"])
         if noise is None:
             noise = torch.randn(b, cfg.action_horizon, cfg.action_dim, device=device)
-        velocity = self._action_velocity(cache, prefix.mask, guides)
-        out["actions"] = euler_sample(velocity, noise, action_steps, cfg.flow.time_precision)
+        mask, positions = self._suffix_layout(prefix.mask, cfg.action_horizon)
+
+        def action_velocity(x: Tensor, t: Tensor) -> Tensor:
+            return velocity("action", x, t, cache.keys, cache.values, mask, positions, guides)
+
+        out["actions"] = euler_sample(action_velocity, noise, action_steps, cfg.flow.time_precision)
         return out
 
-    def _action_velocity(
-        self, cache: KVCache, prefix_mask: Tensor, guides: dict[str, Tensor]
-    ) -> Callable[[Tensor, Tensor], Tensor]:
-        def velocity(x: Tensor, t: Tensor) -> Tensor:
-            hidden = self.run_suffix({"action": self.action_stream(x, t, guides)}, cache, prefix_mask)
-            return self.action_head.velocity(hidden["action"])
+    def stream_velocity(
+        self,
+        stream: str,  # "ear" or "action"
+        x: Tensor,  # [b, n, a] the noisy chunk at time t
+        t: Tensor,  # [b]
+        keys: Tensor,  # [L, b, g, T, d] the prefix cache
+        values: Tensor,
+        mask: Tensor,  # [b, n, T + n] (suffix_attention_mask)
+        positions: Tensor,  # [b, n]
+        guides: dict[str, Tensor],
+    ) -> Tensor:
+        """One suffix pass of one stream over the cached prefix -> its velocity [b, n, a] (float32)."""
+        if stream == "action":
+            tokens, cond = self.action_stream(x, t, guides)
+            head = self.action_head
+        else:
+            tokens, cond = self.fed(stream, self.ear.head.embed(x, t), guides)
+            head = self.ear.head
+        hidden = self.decoder({stream: tokens}, {stream: cond}, mask, positions, KVCache(keys, values))
+        return head.velocity(hidden[stream])
 
-        return velocity
+    @staticmethod
+    def _suffix_layout(prefix_mask: Tensor, length: int) -> tuple[Tensor, Tensor]:
+        return suffix_attention_mask(prefix_mask, [length]), suffix_positions(prefix_mask, [length])
+
+    def compile_sampler(self, mode: str = "default") -> None:
+        """Compile the per-step suffix pass of `sample_actions` (acot/model/sampler.py: modes, warm-up)."""
+        from acot.model.sampler import compiled_velocity
+
+        self._velocity_fn = compiled_velocity(self.stream_velocity, mode)
 
 
 def _squared_error(pred: Tensor, target: Tensor, is_pad: Tensor | None) -> tuple[Tensor, Tensor]:

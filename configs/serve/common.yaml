@@ -11,4 +11,6 @@ inference:
   ear_steps: 10          # Euler steps of the EAR's coarse flow (official: 10)
   device: auto
   seed: 0
+  compile: none          # the denoising step: none (eager) | default (torch.compile) | graphs (CUDA graphs)
+  warmup_batches: [1]    # batch sizes compiled at load (a rollout adds its policy actor's batch)
 safety: {}
