@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=300, help="timed chunks per policy")
     parser.add_argument("--warmup", type=int, default=10, help="untimed chunks per policy first")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (a rollout worker uses 1)")
+    parser.add_argument("--compile", default="none", help="serve.inference.compile: none | default | graphs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, help="write the result as JSON here too")
     args = parser.parse_args(argv)
@@ -58,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     spec = dataset_spec(compose([f"benchmark={args.benchmark}"]))
-    runners = [PolicyRunner.from_dir(p, spec, InferenceConfig(device="cpu")) for p in args.policies]
+    inference = InferenceConfig(device="cpu", compile=args.compile)
+    runners = [PolicyRunner.from_dir(p, spec, inference) for p in args.policies]
     rng = np.random.default_rng(args.seed)
     inputs = [observation(r, rng) for r in runners]
     for runner, obs in zip(runners, inputs):
@@ -89,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
                 "p50_ratio": float(np.median(ms)) / base,
             }
         )
-    result = {"benchmark": args.benchmark, "rounds": args.rounds, "threads": args.threads, "policies": rows}
+    result = {"benchmark": args.benchmark, "rounds": args.rounds, "threads": args.threads, "compile": args.compile,
+              "policies": rows}
     print(f"{'policy':<60} {'variant':>8} {'r':>3} {'p50 ms':>8} {'p95 ms':>8} {'x p50':>6}")
     for row in rows:
         r = row["kv_downsample_ratio"] or "-"
