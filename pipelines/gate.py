@@ -56,9 +56,15 @@ def write_placeholders(outputs: list[str], record: dict[str, Any]) -> None:
         os.replace(tmp, path)  # never half a placeholder
 
 
+USAGE = "usage: acot gate [--needs train|eval] <check.json> [<output> ...] -- <command> [overrides]"
+
+
 def run_overrides(args: list[str]) -> int:
+    if args[:1] in (["-h"], ["--help"]):
+        print(f"{USAGE}\n\n{(__doc__ or '').strip()}")
+        return 0
     if "--" not in args or args.index("--") == len(args) - 1:
-        raise ValueError("usage: acot gate [--needs train|eval] <check.json> [<output> ...] -- <command> [overrides]")
+        raise ValueError(USAGE)
     split = args.index("--")
     p = argparse.ArgumentParser(prog="acot gate", add_help=False)
     p.add_argument("--needs", choices=["train", "eval"], default="eval")
@@ -66,7 +72,7 @@ def run_overrides(args: list[str]) -> int:
     p.add_argument("outputs", nargs="*")
     opts = p.parse_args(args[:split])
     if not opts.verdict:
-        raise ValueError("usage: acot gate [--needs train|eval] <check.json> [<output> ...] -- <command> [overrides]")
+        raise ValueError(USAGE)
     command = args[split + 1 :]
     verdict = read_verdict(Path(opts.verdict))
     missing = verdict["missing_for"][opts.needs]

@@ -43,6 +43,8 @@ def parser(prog: str = "acot submit") -> argparse.ArgumentParser:
 def run_overrides(args: list[str]) -> int:
     if "--" in args:
         own, command = args[: args.index("--")], args[args.index("--") + 1 :]
+    elif args[:1] in (["-h"], ["--help"]):  # its own usage, not a command to submit
+        own, command = args, []
     else:
         own, command = [], args
     p = parser()

@@ -25,6 +25,19 @@ def test_command_help_shows_composed_config(capsys):
     assert "Exact normalisation statistics" in out and "name: sim_lift" in out
 
 
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_every_command_help_prints_its_usage(name, capsys):
+    """`acot <command> --help` is help for every command, Hydra-composed and argparse ones alike, never a
+    request to run (`acot submit --help` had been read as a command to submit)."""
+    try:
+        code = main([name, "--help"])
+    except SystemExit as e:  # argparse's --help exits 0 after printing
+        code = e.code
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert f"acot {name}" in captured.out and "error" not in captured.err
+
+
 def test_unknown_command_suggests(capsys):
     assert main(["statz"]) == 2
     assert "Did you mean 'stats'" in capsys.readouterr().err
