@@ -83,21 +83,25 @@ def main(argv: list[str] | None = None) -> int:
     for variant in args.variants:
         cfg = dataclasses.replace(base, variant=variant)
         eager_out = {}
+        torch.manual_seed(0)
+        with torch.device(device):  # initialised where it runs (a full-size host init takes minutes)
+            policy = ACoTPolicy(cfg).eval()
+        if on_gpu:
+            cast_frozen(policy, torch.bfloat16)
+        # one policy per variant, its modes as compiled step functions beside each other (a full-size policy
+        # per mode would not fit one card three times over)
+        steps = {}
         for mode in args.modes:
-            torch.manual_seed(0)  # the same weights for every mode of a variant
-            with torch.device(device):  # initialised where it runs (a full-size host init takes minutes)
-                policy = ACoTPolicy(cfg).eval()
-            if on_gpu:
-                cast_frozen(policy, torch.bfloat16)
-            if mode != "none":
-                policy.compile_sampler(mode)
+            policy.compile_sampler(mode)
+            steps[mode] = policy.velocity_step
             for batch in args.batches:
                 obs = observation(cfg, batch, device)
                 g = torch.Generator().manual_seed(1)
                 noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim, generator=g).to(device)
                 coarse = torch.randn(batch, cfg.ref_horizon, cfg.action_dim, generator=g).to(device)
 
-                def chunk(policy=policy, obs=obs, noise=noise, coarse=coarse):
+                def chunk(policy=policy, step=steps[mode], obs=obs, noise=noise, coarse=coarse):
+                    policy.velocity_step = step
                     with torch.no_grad(), autocast():
                         return policy.sample_actions(obs, noise=noise, coarse_noise=coarse)["actions"]
 

@@ -20,6 +20,7 @@ seeded with it, per sample, so a sample's chunk does not depend on which other r
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -110,10 +111,6 @@ class PolicyRunner:
         self.action_steps, self.ear_steps = action_steps, ear_steps
         self.device = torch.device(device)
         self._rng = np.random.default_rng(seed)  # seeds of requests that bring none (the server path)
-        # Every model call runs on this one thread: CPU kernels (ATen's OpenMP regions, inductor's compiled
-        # ones) ran 2-5x slower when called from another thread than the one that ran them first, as the
-        # server's connection threads did (docs/performance.md).
-        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="acot-policy")
 
     @classmethod
     def from_dir(
@@ -212,7 +209,7 @@ class PolicyRunner:
             seeds = self._rng.integers(0, 2**62, size=len(observations)).tolist()
         assert len(seeds) == len(observations)
         threads = torch.get_num_threads()  # the caller's setting (per thread under OpenMP) holds there too
-        return self._thread.submit(self._infer_batch, observations, seeds, pad_to, threads).result()
+        return _policy_thread().submit(self._infer_batch, observations, seeds, pad_to, threads).result()
 
     @torch.no_grad()
     def _infer_batch(
@@ -325,6 +322,23 @@ class PolicyRunner:
             noise.append(torch.randn(cfg.action_horizon, cfg.action_dim, generator=g))
         to = {"device": self.device}
         return torch.stack(noise).to(**to), torch.stack(coarse).to(**to) if coarse else None
+
+
+_POLICY_THREAD: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _policy_thread() -> ThreadPoolExecutor:
+    """The one thread of this process that runs every policy's model calls.
+
+    CPU kernels (ATen's OpenMP regions, inductor's compiled ones) ran 2-5x slower when called from a thread
+    other than the one that ran them first, as the server's connection threads did (docs/performance.md). It
+    lives as long as the process: a thread that had run compiled kernels and then exited made a later backward
+    pass in the main thread crash (a segmentation fault, seen in the test suite). A forked child makes its own.
+    """
+    global _POLICY_THREAD
+    if _POLICY_THREAD is None or _POLICY_THREAD[0] != os.getpid():
+        _POLICY_THREAD = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="acot-policy"))
+    return _POLICY_THREAD[1]
 
 
 def _concat(observations: list[Observation]) -> Observation:

@@ -64,7 +64,8 @@ class ACoTPolicy(nn.Module):
         self.iar = ImplicitActionReasoner(cfg) if cfg.uses_iar else None
         self.guidance = build_guidance(cfg)
         self.conditioning = build_conditioning(cfg)
-        self._velocity_fn: Callable[..., Tensor] | None = None  # compile_sampler's, else stream_velocity
+        # the step sample_actions calls: None is the eager stream_velocity; compile_sampler sets a compiled one
+        self.velocity_step: Callable[..., Tensor] | None = None
         late = self.conditioning.late_init()
         _init_weights(self, skip=late)
         for module in late:  # as if built after the rest: the construction draws, then the init
@@ -280,7 +281,7 @@ class ACoTPolicy(nn.Module):
         prefix, cache = self.encode_prefix(obs)
         guides, reading = self.read_prefix(prefix, cache, None)
         out: dict[str, Tensor] = dict(reading.outputs)
-        velocity = self._velocity_fn or self.stream_velocity
+        velocity = self.velocity_step or self.stream_velocity
         if self.ear is not None:
             if coarse_noise is None:
                 coarse_noise = torch.randn(b, cfg.ref_horizon, cfg.action_dim, device=device)
@@ -330,7 +331,7 @@ class ACoTPolicy(nn.Module):
         """Compile the per-step suffix pass of `sample_actions` (acot/model/sampler.py: modes, warm-up)."""
         from acot.model.sampler import compiled_velocity
 
-        self._velocity_fn = compiled_velocity(self.stream_velocity, mode)
+        self.velocity_step = compiled_velocity(self.stream_velocity, mode)
 
 
 def _squared_error(pred: Tensor, target: Tensor, is_pad: Tensor | None) -> tuple[Tensor, Tensor]:

@@ -62,9 +62,9 @@ def test_graphs_mode_needs_cuda_and_modes_are_checked():
     assert compiled_velocity(lambda x: x, "none") is None
 
 
-def test_the_model_runs_on_the_runners_own_thread_with_the_callers_thread_count(tmp_path):
+def test_the_model_runs_on_one_policy_thread_with_the_callers_thread_count(tmp_path):
     """Kernels ran several times slower when called from a thread other than the one that ran them first (the
-    server's connection threads): every model call goes to one thread of the runner's, at the caller's
+XX
     torch thread count."""
     import threading
 
